@@ -1,0 +1,264 @@
+"""Scripted experts that read the true simulator state, for demonstrations.
+
+Each expert is a script of phases written as generators that yield absolute actions; phases end on
+a measured condition or a step budget, never on time alone, so the same expert works across
+randomness levels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+
+from lerobot_korr.envs import pieces
+from lerobot_korr.envs.furniture_env import FurnitureEnv
+from lerobot_korr.envs.rotations import GRIPPER_DOWN, quat_yaw, rot6d_from_matrix, yaw_matrix
+from lerobot_korr.envs.tasks.one_leg import OneLegTask, ReachTask
+
+OPEN = -1.0
+CLOSED = 1.0
+COLLAR_GRASP_HEIGHT = 0.045  # TCP height to grip a collar (2-4 cm) without the pads touching the plate
+GRASP_BELOW_TOP = 0.022  # TCP this far below a leg's top end: pads hold the top 4 cm
+CARRY_HEIGHT = 0.17
+TWIST = 1.8  # rad per regrasp
+TWIST_START = 0.9
+
+
+def grip_for_width(width: float) -> float:
+    return float(np.clip(1.0 - 2.0 * width / 0.08, -1.0, 1.0))
+
+
+class Expert:
+    """Base: a script of phases yielding actions, and the move primitive they share."""
+
+    def __init__(self, env: FurnitureEnv, max_speed: float = 0.02, max_turn: float = 0.2):
+        self.env = env
+        self.max_speed = max_speed  # m per control step
+        self.max_turn = max_turn  # rad per control step
+        self._script: Iterator[np.ndarray] | None = None
+        self._yaw = 0.0
+        self._grip = OPEN
+        self._target = None
+
+    @property
+    def world(self):
+        return self.env.world
+
+    def reset(self) -> None:
+        pos, rot = self.world.tcp_pose()
+        self._target = pos
+        self._yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
+        self._grip = OPEN
+        self._script = self.script()
+
+    def act(self) -> np.ndarray:
+        if self._script is None:
+            self.reset()
+        return next(self._script)
+
+    def script(self) -> Iterator[np.ndarray]:
+        raise NotImplementedError
+
+    def action(self, pos: np.ndarray, yaw: float, grip: float) -> np.ndarray:
+        self._target, self._yaw, self._grip = np.asarray(pos, dtype=float), float(yaw), float(grip)
+        return np.concatenate([self._target, rot6d_from_matrix(yaw_matrix(yaw) @ GRIPPER_DOWN), [grip]]).astype(
+            np.float32
+        )
+
+    def move(
+        self, pos, yaw: float | None = None, grip: float | None = None, tol: float = 0.004, budget: int = 60
+    ) -> Iterator[np.ndarray]:
+        """Straight-line move of the commanded target, speed-limited, until the measured TCP arrives."""
+        pos = np.asarray(pos, dtype=float)
+        yaw = self._yaw if yaw is None else yaw
+        grip = self._grip if grip is None else grip
+        for _ in range(budget):
+            delta = pos - self._target
+            dist = np.linalg.norm(delta)
+            step = delta if dist <= self.max_speed else delta * self.max_speed / dist
+            dyaw = np.clip(yaw - self._yaw, -self.max_turn, self.max_turn)
+            yield self.action(self._target + step, self._yaw + dyaw, grip)
+            tcp, _ = self.world.tcp_pose()
+            if dist <= self.max_speed and abs(yaw - self._yaw) < 1e-6 and np.linalg.norm(tcp - pos) < tol:
+                return
+
+    def hold(self, steps: int, grip: float | None = None) -> Iterator[np.ndarray]:
+        for _ in range(steps):
+            yield self.action(self._target, self._yaw, self._grip if grip is None else grip)
+
+
+class OneLegExpert(Expert):
+    def __init__(self, env: FurnitureEnv, **kwargs):
+        super().__init__(env, **kwargs)
+        if not isinstance(env.furniture_task, OneLegTask):
+            raise ValueError(f"OneLegExpert needs the one_leg task, got {env.furniture_task.name}")
+        self.task: OneLegTask = env.furniture_task
+
+    # --- true state -------------------------------------------------------------------------
+    def tabletop(self) -> tuple[np.ndarray, float]:
+        d = self.world.data
+        return d.xpos[self.task.tabletop_id].copy(), quat_yaw(d.xquat[self.task.tabletop_id])
+
+    def corner(self) -> np.ndarray:
+        return self.world.data.mocap_pos[self.task.fixture_mocap][:2].copy()
+
+    def leg_top(self, leg: int) -> np.ndarray:
+        d = self.world.data
+        body = self.task.leg_ids[leg]
+        axis = d.xmat[body].reshape(3, 3)[:, 2]
+        axis = axis if axis[2] >= 0 else -axis
+        return d.xpos[body] + pieces.LEG_HALF_LENGTH * axis
+
+    def leg_bottom(self, leg: int) -> np.ndarray:
+        d = self.world.data
+        return 2 * d.xpos[self.task.leg_ids[leg]] - self.leg_top(leg)
+
+    def socket_world(self, socket: int) -> np.ndarray:
+        d = self.world.data
+        rot = d.xmat[self.task.tabletop_id].reshape(3, 3)
+        local = np.array([*pieces.SOCKETS[socket], pieces.FLOOR_TOP])
+        return d.xpos[self.task.tabletop_id] + rot @ local
+
+    # --- the script ---------------------------------------------------------------------------
+    def script(self) -> Iterator[np.ndarray]:
+        yield from self.place_tabletop()
+        socket = self.choose_socket()
+        leg = self.choose_leg(socket)
+        yield from self.pick(leg)
+        yield from self.insert(leg, socket)
+        yield from self.screw(leg, socket)
+        yield from self.move(self._target + [0, 0, 0.08], grip=OPEN)
+        while True:
+            yield from self.hold(1)
+
+    def place_tabletop(self) -> Iterator[np.ndarray]:
+        """Grip the tabletop by the collar nearest the robot, square it up away from the fixture, and slide
+        it flush into the fixture corner."""
+        centre, top_yaw = self.tabletop()
+        collar = int(np.argmin([np.linalg.norm(self.socket_world(j)[:2]) for j in range(4)]))
+        hand_yaw = _wrap_quarter(top_yaw)
+        above = self.socket_world(collar)
+        yield from self.move([above[0], above[1], 0.10], yaw=hand_yaw, grip=OPEN, tol=0.008)
+        above = self.socket_world(collar)
+        yield from self.move([above[0], above[1], COLLAR_GRASP_HEIGHT], tol=0.004)
+        yield from self.hold(6, grip=CLOSED)
+
+        # The grip, in the plate's frame, fixes where the hand must be for any plate pose.
+        centre, top_yaw = self.tabletop()
+        tcp, _ = self.world.tcp_pose()
+        grip_local = yaw_matrix(top_yaw)[:2, :2].T @ (tcp[:2] - centre[:2])
+        grip_yaw = self._yaw - top_yaw
+        corner = self.corner()
+        # Turning sweeps the plate's corners through a circle: do it clear of the fixture walls.
+        sweep = pieces.TABLETOP_HALF * np.sqrt(2) + 0.012
+        waypoints = [
+            (np.minimum(centre[:2], corner - sweep), top_yaw),
+            (np.minimum(centre[:2], corner - sweep), top_yaw - _wrap_quarter(top_yaw)),
+            (corner - pieces.TABLETOP_HALF - 0.015, top_yaw - _wrap_quarter(top_yaw)),
+            (corner - pieces.TABLETOP_HALF + 0.003, top_yaw - _wrap_quarter(top_yaw)),
+        ]
+        plate_xy, plate_yaw = centre[:2].copy(), top_yaw
+        for goal_xy, goal_yaw in waypoints:
+            n = int(np.ceil(max(np.linalg.norm(goal_xy - plate_xy) / 0.01, abs(goal_yaw - plate_yaw) / 0.08, 1)))
+            for k in range(1, n + 1):
+                xy = plate_xy + (goal_xy - plate_xy) * k / n
+                yaw = plate_yaw + (goal_yaw - plate_yaw) * k / n
+                hand = xy + yaw_matrix(yaw)[:2, :2] @ grip_local
+                yield self.action([hand[0], hand[1], COLLAR_GRASP_HEIGHT], yaw + grip_yaw, CLOSED)
+            plate_xy, plate_yaw = goal_xy, goal_yaw
+        yield from self.hold(3)
+        yield from self.hold(3, grip=OPEN)
+        lift = self._target.copy()
+        lift[2] = 0.10
+        yield from self.move(lift, tol=0.01)
+
+    def choose_socket(self) -> int:
+        """The socket farthest from the fixture walls, so the fingers have room."""
+        corner = self.corner()
+        scores = [np.sum(self.socket_world(j)[:2] - corner) for j in range(4)]
+        return int(np.argmin(scores))
+
+    def choose_leg(self, socket: int) -> int:
+        target = self.socket_world(socket)[:2]
+        dists = [np.linalg.norm(self.leg_top(i)[:2] - target) for i in range(pieces.N_LEGS)]
+        return int(np.argmin(dists))
+
+    def pick(self, leg: int) -> Iterator[np.ndarray]:
+        top = self.leg_top(leg)
+        yield from self.move([top[0], top[1], CARRY_HEIGHT], yaw=TWIST_START, grip=grip_for_width(0.055), tol=0.01)
+        top = self.leg_top(leg)
+        yield from self.move([top[0], top[1], top[2] - GRASP_BELOW_TOP], tol=0.003)
+        yield from self.hold(6, grip=CLOSED)
+        lifted = self._target.copy()
+        lifted[2] = CARRY_HEIGHT
+        yield from self.move(lifted, tol=0.01)
+
+    def insert(self, leg: int, socket: int) -> Iterator[np.ndarray]:
+        """Bring the leg's bottom over the socket, then descend, correcting with the measured leg pose."""
+        for height, tol, budget in ((0.05, 0.004, 60), (0.012, 0.002, 40)):
+            for _ in range(budget):
+                tcp, _ = self.world.tcp_pose()
+                offset = tcp - self.leg_bottom(leg)
+                goal = self.socket_world(socket) + offset
+                goal[2] += height
+                yield from self.move(goal, budget=1)
+                if np.linalg.norm(self.leg_bottom(leg)[:2] - self.socket_world(socket)[:2]) < tol and (
+                    np.linalg.norm(tcp - goal) < 0.004
+                ):
+                    break
+        for _ in range(30):
+            if self.task.threads.engaged[leg] == socket:
+                return
+            tcp, _ = self.world.tcp_pose()
+            offset = tcp - self.leg_bottom(leg)
+            goal = self.socket_world(socket) + offset
+            goal[2] -= 0.003
+            yield from self.move(goal, budget=1)
+
+    def screw(self, leg: int, socket: int) -> Iterator[np.ndarray]:
+        threads = self.task.threads
+        for _cycle in range(8):
+            if threads.screw_fraction(self.world.data, socket) >= 0.995:
+                return
+            # Twist clockwise (seen from above) while following the leg down the thread.
+            yaw = self._yaw
+            while yaw > TWIST_START - TWIST + 1e-6:
+                yaw = max(yaw - 0.15, TWIST_START - TWIST)
+                top = self.leg_top(leg)
+                yield self.action([top[0], top[1], top[2] - GRASP_BELOW_TOP], yaw, CLOSED)
+            yield from self.hold(2)
+            if threads.screw_fraction(self.world.data, socket) >= 0.995:
+                return
+            yield from self.hold(3, grip=grip_for_width(0.05))
+            top = self.leg_top(leg)
+            yield from self.move([top[0], top[1], top[2] - GRASP_BELOW_TOP], yaw=TWIST_START, budget=15)
+            yield from self.hold(5, grip=CLOSED)
+
+
+class ReachExpert(Expert):
+    def __init__(self, env: FurnitureEnv, **kwargs):
+        super().__init__(env, **kwargs)
+        if not isinstance(env.furniture_task, ReachTask):
+            raise ValueError(f"ReachExpert needs the reach task, got {env.furniture_task.name}")
+        self.task: ReachTask = env.furniture_task
+
+    def script(self) -> Iterator[np.ndarray]:
+        yield from self.move(self.task.target(), yaw=0.0, grip=OPEN, tol=0.003, budget=1000)
+        while True:
+            yield from self.hold(1)
+
+
+def _wrap_quarter(angle: float) -> float:
+    """An angle modulo 90 degrees, in [-45, 45) degrees: a square looks the same every quarter turn."""
+    return (angle + np.pi / 4) % (np.pi / 2) - np.pi / 4
+
+
+EXPERTS = {"one_leg": OneLegExpert, "reach": ReachExpert}
+
+
+def make_expert(env: FurnitureEnv) -> Expert:
+    name = env.furniture_task.name
+    if name not in EXPERTS:
+        raise ValueError(f"No scripted expert for task {name!r}; experts exist for: {', '.join(EXPERTS)}")
+    return EXPERTS[name](env)

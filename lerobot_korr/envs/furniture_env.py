@@ -1,0 +1,156 @@
+"""The gymnasium env: a task's world driven at 10 Hz through differential IK.
+
+Action (10, float32): absolute gripper-centre position in the robot base frame (3, m), its rotation in
+the 6D representation (6, the rotation matrix's first two columns; normalized by Gram-Schmidt), and
+the gripper command (1): -1 fully open (80 mm) to +1 closed, force-limited at 70 N.
+Positions are clipped to `WORKSPACE_LOW`/`WORKSPACE_HIGH`, the gripper command to [-1, 1].
+
+Observation (dict):
+- `agent_pos` (16): gripper-centre position 3, 6D rotation 6, linear velocity 3, angular velocity 3
+  (world frame), gripper width 1.
+- `environment_state` (7 per body): position 3 + quaternion 4 (w first) of the task's `state_bodies`;
+  one_leg: tabletop, leg0, leg1, leg2, leg3, fixture (42).
+- `pixels` (H, W, 3 uint8), only with `obs_type="pixels_state"`.
+
+`info["is_success"]` is set on every step; reward is sparse (1.0 on success, which also terminates).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from lerobot_korr.envs import franka
+from lerobot_korr.envs.controller import DifferentialIK
+from lerobot_korr.envs.randomness import get_level, random_force_torque
+from lerobot_korr.envs.rotations import matrix_from_rot6d, rot6d_from_matrix
+from lerobot_korr.envs.tasks import make_task
+from lerobot_korr.envs.world import TIMESTEP, World
+
+CONTROL_HZ = 10
+N_SUBSTEPS = round(1.0 / (CONTROL_HZ * TIMESTEP))
+WORKSPACE_LOW = np.array([0.20, -0.45, 0.005])
+WORKSPACE_HIGH = np.array([0.85, 0.40, 0.60])
+ACTION_DIM = 10
+AGENT_POS_DIM = 16
+OBS_TYPES = ("state", "pixels_state")
+
+
+class FurnitureEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
+
+    def __init__(
+        self,
+        task: str = "one_leg",
+        randomness: str = "low",
+        disturbance: bool = False,
+        obs_type: str = "state",
+        render_mode: str | None = "rgb_array",
+        observation_width: int = 128,
+        observation_height: int = 128,
+        episode_length: int | None = None,
+        camera: str = "front",
+    ):
+        if obs_type not in OBS_TYPES:
+            raise ValueError(f"Unknown obs_type {obs_type!r}; valid: {', '.join(OBS_TYPES)}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"Unknown render_mode {render_mode!r}; valid: rgb_array, None")
+        self.furniture_task = make_task(task)
+        self.level = get_level(randomness)
+        self.disturbance = bool(disturbance)
+        self.obs_type = obs_type
+        self.render_mode = render_mode
+        self.width, self.height = observation_width, observation_height
+        self.camera = camera
+        self.episode_length = episode_length or self.furniture_task.episode_length
+        if self.episode_length <= 0:
+            raise ValueError(f"episode_length must be positive, got {self.episode_length}")
+        # What LeRobot's eval and async vector envs read off each sub-env.
+        self.task = task
+        self.task_description = self.furniture_task.description
+
+        self.world = World(self.furniture_task.pieces(), observation_width, observation_height)
+        self.furniture_task.bind(self.world)
+        self.ik = DifferentialIK()
+        self._renderer: mujoco.Renderer | None = None
+        self._steps = 0
+
+        n_state = 7 * len(self.furniture_task.state_bodies)
+        obs = {
+            "agent_pos": spaces.Box(-np.inf, np.inf, (AGENT_POS_DIM,), np.float32),
+            "environment_state": spaces.Box(-np.inf, np.inf, (n_state,), np.float32),
+        }
+        if obs_type == "pixels_state":
+            obs["pixels"] = spaces.Box(0, 255, (observation_height, observation_width, 3), np.uint8)
+        self.observation_space = spaces.Dict(obs)
+        low = np.concatenate([WORKSPACE_LOW, -np.ones(7)]).astype(np.float32)
+        high = np.concatenate([WORKSPACE_HIGH, np.ones(7)]).astype(np.float32)
+        self.action_space = spaces.Box(low, high, dtype=np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        mujoco.mj_resetData(self.world.model, self.world.data)
+        self.furniture_task.reset(self.np_random, self.level)
+        mujoco.mj_forward(self.world.model, self.world.data)
+        self.ik.reset(self.world.data.qpos[self.world.arm_qpos_adr])
+        self._steps = 0
+        return self._observation(), {"is_success": False}
+
+    def step(self, action: np.ndarray):
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action contains NaN or infinite values: {action}")
+        pos = np.clip(action[:3], WORKSPACE_LOW, WORKSPACE_HIGH)
+        rot = matrix_from_rot6d(action[3:9])
+        grip = float(np.clip(action[9], -1.0, 1.0))
+
+        data, model = self.world.data, self.world.model
+        data.ctrl[self.world.arm_actuators] = self.ik.solve(pos, rot)
+        data.ctrl[self.world.gripper_actuator] = franka.FINGER_MAX * (1.0 - grip) / 2.0
+        if self.disturbance:
+            n = len(self.furniture_task.disturbed_body_ids)
+            data.xfrc_applied[self.furniture_task.disturbed_body_ids] = random_force_torque(self.np_random, self.level, n)
+        mujoco.mj_step(model, data, nstep=N_SUBSTEPS)
+        self.furniture_task.after_step()
+        self._steps += 1
+
+        unstable = not np.all(np.isfinite(data.qpos))
+        success = (not unstable) and self.furniture_task.is_success()
+        info = {"is_success": success}
+        if unstable:
+            # MuJoCo diverged; end the episode rather than return garbage (counts as a failure).
+            info["physics_unstable"] = True
+            mujoco.mj_resetData(model, data)
+            mujoco.mj_forward(model, data)
+        truncated = (self._steps >= self.episode_length) or unstable
+        return self._observation(), self.furniture_task.reward(success), success, truncated, info
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        pos, rot = self.world.tcp_pose()
+        agent = np.concatenate([pos, rot6d_from_matrix(rot), self.world.tcp_velocity(), [self.world.gripper_width()]])
+        obs = {"agent_pos": agent.astype(np.float32), "environment_state": self.furniture_task.environment_state()}
+        if self.obs_type == "pixels_state":
+            obs["pixels"] = self._render()
+        return obs
+
+    def _render(self) -> np.ndarray:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.world.model, self.height, self.width)
+        self._renderer.update_scene(self.world.data, camera=self.camera)
+        return self._renderer.render().copy()
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        return self._render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

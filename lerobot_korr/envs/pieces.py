@@ -1,0 +1,175 @@
+"""Furniture pieces as MJCF: the square table (a tabletop with four threaded corner sockets, four
+legs) and the corner fixture the tabletop is pushed against.
+
+Tabletop frame: origin at the plate's centre, z up. The plate spans z in [-PLATE_HALF, PLATE_HALF];
+socket collars rise above it. A socket is a round hole (an octagon of boxes) through the plate and
+collar, closed below by a floor at FLOOR_TOP. Each socket carries a hidden "nut" body with a slide
+and a spin joint on the socket axis, coupled so that descending takes real turning (see
+`thread.py`), and an inactive weld to each leg that the thread engages.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lerobot_korr.envs.world import PieceXML
+
+TABLETOP_HALF = 0.08  # a 16 cm square
+PLATE_HALF = 0.01  # 2 cm thick
+SOCKET_OFFSET = 0.052  # socket axes at (+-, +-) this from the centre
+HOLE_RADIUS = 0.0145  # inscribed radius of the octagonal hole: 2 mm clearance around a leg
+COLLAR_WALL = 0.005
+COLLAR_HEIGHT = 0.02
+FLOOR_TOP = 0.005  # a leg rests here, in the tabletop frame, until its thread engages
+LEG_RADIUS = 0.0125
+LEG_HALF_LENGTH = 0.05
+LEG_MASS = 0.1
+TABLETOP_MASS = 0.4
+THREAD_PITCH = 0.005  # m of descent per full turn
+THREAD_TRAVEL = 0.005  # one full turn to screw a leg down
+N_LEGS = 4
+FIXTURE_HEIGHT = 0.035
+FIXTURE_THICKNESS = 0.02
+FIXTURE_LENGTH = 0.26
+
+SOCKETS = np.array(
+    [[SOCKET_OFFSET, SOCKET_OFFSET], [-SOCKET_OFFSET, SOCKET_OFFSET], [-SOCKET_OFFSET, -SOCKET_OFFSET],
+     [SOCKET_OFFSET, -SOCKET_OFFSET]]
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SocketNames:
+    floor_geom: str
+    nut_body: str
+    slide_joint: str
+    spin_joint: str
+
+
+def socket_names(j: int) -> SocketNames:
+    return SocketNames(f"socket{j}_floor", f"nut{j}", f"nut{j}_slide", f"nut{j}_spin")
+
+
+def weld_name(leg: int, socket: int) -> str:
+    return f"thread_leg{leg}_socket{socket}"
+
+
+def _octagon_ring(cx: float, cy: float, z0: float, z1: float, inner: float, wall: float, prefix: str) -> str:
+    """Eight boxes whose inner faces are tangent to a circle of radius `inner`."""
+    half_side = inner * np.tan(np.pi / 8) + wall * np.tan(np.pi / 8)
+    r = inner + wall / 2
+    zc, hz = (z0 + z1) / 2, (z1 - z0) / 2
+    geoms = []
+    for k in range(8):
+        a = k * np.pi / 4
+        geoms.append(
+            f'<geom name="{prefix}_{k}" class="shell" type="box" size="{wall / 2:.5f} {half_side:.5f} {hz:.5f}" '
+            f'pos="{cx + r * np.cos(a):.5f} {cy + r * np.sin(a):.5f} {zc:.5f}" euler="0 0 {a:.5f}"/>'
+        )
+    return "\n".join(geoms)
+
+
+def _holed_plate() -> str:
+    """The plate as boxes around four square openings; the octagonal collars inside them make the holes round."""
+    h = TABLETOP_HALF
+    # A square opening large enough for the octagon's outer boxes to fill its rim.
+    s = HOLE_RADIUS + COLLAR_WALL
+    lo, hi = SOCKET_OFFSET - s, SOCKET_OFFSET + s
+    boxes = []
+
+    def box(x0: float, x1: float, y0: float, y1: float, name: str) -> None:
+        boxes.append(
+            f'<geom name="{name}" class="shell" type="box" '
+            f'size="{(x1 - x0) / 2:.5f} {(y1 - y0) / 2:.5f} {PLATE_HALF:.5f}" '
+            f'pos="{(x0 + x1) / 2:.5f} {(y0 + y1) / 2:.5f} 0"/>'
+        )
+
+    box(-h, h, -lo, lo, "plate_mid")
+    for sign, tag in ((1, "p"), (-1, "n")):
+        ya, yb = sorted((sign * lo, sign * hi))
+        box(-lo, lo, ya, yb, f"plate_{tag}_between")
+        box(hi, h, ya, yb, f"plate_{tag}_right")
+        box(-h, -hi, ya, yb, f"plate_{tag}_left")
+        yc, yd = sorted((sign * hi, sign * h))
+        box(-h, h, yc, yd, f"plate_{tag}_edge")
+    return "\n".join(boxes)
+
+
+def _socket(j: int) -> str:
+    cx, cy = SOCKETS[j]
+    names = socket_names(j)
+    pitch_coef = THREAD_PITCH / (2 * np.pi)
+    max_spin = THREAD_TRAVEL / pitch_coef
+    in_plate = _octagon_ring(cx, cy, -PLATE_HALF, PLATE_HALF, HOLE_RADIUS, COLLAR_WALL, f"socket{j}_hole")
+    collar = _octagon_ring(
+        cx, cy, PLATE_HALF, PLATE_HALF + COLLAR_HEIGHT, HOLE_RADIUS, COLLAR_WALL, f"socket{j}_collar"
+    )
+    floor_half = (FLOOR_TOP + PLATE_HALF) / 2
+    # The nut has no collision geometry; it only carries the thread's joints. Its small armature keeps the
+    # weld stiff against a leg's weight; frictionloss keeps the thread from being back-driven by a push.
+    return f"""
+{in_plate}
+{collar}
+<geom name="{names.floor_geom}" class="floor" type="box" size="{HOLE_RADIUS:.5f} {HOLE_RADIUS:.5f} {floor_half:.5f}"
+      pos="{cx:.5f} {cy:.5f} {-PLATE_HALF + floor_half:.5f}"/>
+<body name="{names.nut_body}" pos="{cx:.5f} {cy:.5f} {FLOOR_TOP:.5f}">
+  <inertial pos="0 0 0" mass="0.02" diaginertia="1e-5 1e-5 1e-5"/>
+  <joint name="{names.slide_joint}" type="slide" axis="0 0 1" range="{-THREAD_TRAVEL:.5f} 0" armature="0.05"
+         damping="0.5"/>
+  <joint name="{names.spin_joint}" type="hinge" axis="0 0 1" range="{-max_spin:.5f} 0" armature="0.001"
+         frictionloss="0.01" damping="0.002"/>
+</body>"""
+
+
+def square_table_xml() -> PieceXML:
+    """Tabletop with four sockets, four legs, and the L-shaped fixture (a mocap body placed at reset)."""
+    sockets = "\n".join(_socket(j) for j in range(4))
+    legs = "\n".join(
+        f"""
+<body name="leg{i}" pos="{0.3 + 0.08 * i:.3f} -0.25 {LEG_HALF_LENGTH}">
+  <freejoint name="leg{i}_free"/>
+  <inertial pos="0 0 0" mass="{LEG_MASS}"
+            diaginertia="{LEG_MASS * (3 * LEG_RADIUS**2 + (2 * LEG_HALF_LENGTH) ** 2) / 12:.3e}
+                         {LEG_MASS * (3 * LEG_RADIUS**2 + (2 * LEG_HALF_LENGTH) ** 2) / 12:.3e}
+                         {LEG_MASS * LEG_RADIUS**2 / 2:.3e}"/>
+  <geom name="leg{i}_geom" class="part" type="cylinder" size="{LEG_RADIUS} {LEG_HALF_LENGTH}"
+        rgba="0.80 0.62 0.40 1"/>
+  <geom name="leg{i}_mark" type="box" size="0.002 0.006 0.03" pos="{LEG_RADIUS} 0 0.01" contype="0"
+        conaffinity="0" rgba="0.35 0.25 0.15 1"/>
+</body>"""
+        for i in range(N_LEGS)
+    )
+    half_len = FIXTURE_LENGTH / 2
+    t = FIXTURE_THICKNESS / 2
+    fh = FIXTURE_HEIGHT / 2
+    # The fixture's frame is its inner corner; the walls lie behind (+x) and to the left (+y) of it.
+    fixture = f"""
+<body name="fixture" mocap="true" pos="0.65 0.12 0">
+  <geom name="fixture_back" class="fixture" type="box" size="{t} {half_len} {fh}"
+        pos="{t} {-half_len + 2 * t} {fh}"/>
+  <geom name="fixture_side" class="fixture" type="box" size="{half_len} {t} {fh}"
+        pos="{-half_len + 2 * t} {t} {fh}"/>
+</body>"""
+    tabletop = f"""
+<body name="tabletop" pos="0.5 0 {PLATE_HALF}">
+  <freejoint name="tabletop_free"/>
+  <inertial pos="0 0 0" mass="{TABLETOP_MASS}" diaginertia="0.0017 0.0017 0.0034"/>
+  <geom name="tabletop_support" class="support" type="box" size="{TABLETOP_HALF} {TABLETOP_HALF} 0.002"
+        pos="0 0 {-PLATE_HALF + 0.002}"/>
+  {_holed_plate()}
+  {sockets}
+</body>"""
+    welds = "\n".join(
+        f'<weld name="{weld_name(i, j)}" body1="{socket_names(j).nut_body}" body2="leg{i}" active="false" '
+        f'solref="0.004 1" solimp="0.99 0.999 0.001"/>'
+        for i in range(N_LEGS)
+        for j in range(4)
+    )
+    threads = "\n".join(
+        f'<joint joint1="{socket_names(j).slide_joint}" joint2="{socket_names(j).spin_joint}" '
+        f'polycoef="0 {THREAD_PITCH / (2 * np.pi):.7f} 0 0 0" solref="0.004 1" solimp="0.99 0.999 0.001"/>'
+        for j in range(4)
+    )
+    return PieceXML(bodies=tabletop + fixture + legs, equalities=threads + "\n" + welds)

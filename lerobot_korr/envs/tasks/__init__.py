@@ -1,0 +1,17 @@
+"""Tasks by name. Each furniture task is one `Task` subclass."""
+
+from __future__ import annotations
+
+from lerobot_korr.envs.tasks.base import Task
+from lerobot_korr.envs.tasks.one_leg import OneLegTask, ReachTask
+
+TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (OneLegTask, ReachTask)}
+
+
+def make_task(name: str) -> Task:
+    if name not in TASKS:
+        raise ValueError(f"Unknown furniture task {name!r}; valid tasks: {', '.join(TASKS)}")
+    return TASKS[name]()
+
+
+__all__ = ["TASKS", "Task", "make_task", "OneLegTask", "ReachTask"]

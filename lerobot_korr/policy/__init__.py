@@ -1,0 +1,1 @@
+"""The `korr` policy: a Koopman-guided residual around a frozen LeRobot diffusion policy."""
