@@ -59,7 +59,7 @@ class DifferentialIK:
         return self.data.site_xpos[self.site].copy(), self.data.site_xmat[self.site].reshape(3, 3).copy()
 
     def solve(self, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
-        """Joint targets (7) for a TCP position (3) and rotation matrix (3x3); also kept as the next warm start."""
+        """Joint targets (7) for a TCP position (3) and rotation (3x3); kept as the next warm start."""
         q = self.q.copy()
         start = q.copy()
         for _ in range(self.iterations):
@@ -73,7 +73,8 @@ class DifferentialIK:
             jjt = jac @ jac.T + (self.damping**2) * np.eye(6)
             dq = jac.T @ np.linalg.solve(jjt, err)
             # Posture task in the Jacobian's null space keeps the redundant elbow away from its limits.
-            null = np.eye(7) - jac.T @ np.linalg.solve(jjt, jac)
+            # The projector uses the undamped pseudo-inverse so the posture pull cannot leak into the pose.
+            null = np.eye(7) - np.linalg.pinv(jac) @ jac
             dq += null @ (self.nullspace_gain * (franka.HOME_QPOS - q))
             q = np.clip(q + dq, franka.JOINT_LOWER, franka.JOINT_UPPER)
         step = np.clip(q - start, -self.max_joint_step, self.max_joint_step)

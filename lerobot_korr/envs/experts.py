@@ -62,9 +62,9 @@ class Expert:
 
     def action(self, pos: np.ndarray, yaw: float, grip: float) -> np.ndarray:
         self._target, self._yaw, self._grip = np.asarray(pos, dtype=float), float(yaw), float(grip)
-        return np.concatenate([self._target, rot6d_from_matrix(yaw_matrix(yaw) @ GRIPPER_DOWN), [grip]]).astype(
-            np.float32
-        )
+        return np.concatenate(
+            [self._target, rot6d_from_matrix(yaw_matrix(yaw) @ GRIPPER_DOWN), [grip]]
+        ).astype(np.float32)
 
     def move(
         self, pos, yaw: float | None = None, grip: float | None = None, tol: float = 0.004, budget: int = 60
@@ -160,7 +160,9 @@ class OneLegExpert(Expert):
         ]
         plate_xy, plate_yaw = centre[:2].copy(), top_yaw
         for goal_xy, goal_yaw in waypoints:
-            n = int(np.ceil(max(np.linalg.norm(goal_xy - plate_xy) / 0.01, abs(goal_yaw - plate_yaw) / 0.08, 1)))
+            n = int(
+                np.ceil(max(np.linalg.norm(goal_xy - plate_xy) / 0.01, abs(goal_yaw - plate_yaw) / 0.08, 1))
+            )
             for k in range(1, n + 1):
                 xy = plate_xy + (goal_xy - plate_xy) * k / n
                 yaw = plate_yaw + (goal_yaw - plate_yaw) * k / n
@@ -186,7 +188,9 @@ class OneLegExpert(Expert):
 
     def pick(self, leg: int) -> Iterator[np.ndarray]:
         top = self.leg_top(leg)
-        yield from self.move([top[0], top[1], CARRY_HEIGHT], yaw=TWIST_START, grip=grip_for_width(0.055), tol=0.01)
+        yield from self.move(
+            [top[0], top[1], CARRY_HEIGHT], yaw=TWIST_START, grip=grip_for_width(0.055), tol=0.01
+        )
         top = self.leg_top(leg)
         yield from self.move([top[0], top[1], top[2] - GRASP_BELOW_TOP], tol=0.003)
         yield from self.hold(6, grip=CLOSED)

@@ -118,7 +118,8 @@ def franka_actuator_xml() -> str:
     # The servo targets one finger; the other follows through the equality, as Franka's mechanism does.
     # 70 N continuous force is Franka's gripper rating.
     gripper = (
-        f'<general name="gripper" joint="finger_joint1" biastype="affine" gainprm="2000" biasprm="0 -2000 -40" '
+        '<general name="gripper" joint="finger_joint1" biastype="affine" gainprm="2000" '
+        'biasprm="0 -2000 -40" '
         f'ctrlrange="0 {FINGER_MAX}" forcerange="-70 70"/>'
     )
     return arm + "\n" + gripper

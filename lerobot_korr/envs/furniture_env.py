@@ -69,6 +69,8 @@ class FurnitureEnv(gym.Env):
         self.episode_length = episode_length or self.furniture_task.episode_length
         if self.episode_length <= 0:
             raise ValueError(f"episode_length must be positive, got {self.episode_length}")
+        # The env truncates itself; LeRobot's eval reads the cap under gymnasium's TimeLimit name.
+        self._max_episode_steps = self.episode_length
         # What LeRobot's eval and async vector envs read off each sub-env.
         self.task = task
         self.task_description = self.furniture_task.description
@@ -115,7 +117,9 @@ class FurnitureEnv(gym.Env):
         data.ctrl[self.world.gripper_actuator] = franka.FINGER_MAX * (1.0 - grip) / 2.0
         if self.disturbance:
             n = len(self.furniture_task.disturbed_body_ids)
-            data.xfrc_applied[self.furniture_task.disturbed_body_ids] = random_force_torque(self.np_random, self.level, n)
+            data.xfrc_applied[self.furniture_task.disturbed_body_ids] = random_force_torque(
+                self.np_random, self.level, n
+            )
         mujoco.mj_step(model, data, nstep=N_SUBSTEPS)
         self.furniture_task.after_step()
         self._steps += 1
@@ -133,8 +137,13 @@ class FurnitureEnv(gym.Env):
 
     def _observation(self) -> dict[str, np.ndarray]:
         pos, rot = self.world.tcp_pose()
-        agent = np.concatenate([pos, rot6d_from_matrix(rot), self.world.tcp_velocity(), [self.world.gripper_width()]])
-        obs = {"agent_pos": agent.astype(np.float32), "environment_state": self.furniture_task.environment_state()}
+        agent = np.concatenate(
+            [pos, rot6d_from_matrix(rot), self.world.tcp_velocity(), [self.world.gripper_width()]]
+        )
+        obs = {
+            "agent_pos": agent.astype(np.float32),
+            "environment_state": self.furniture_task.environment_state(),
+        }
         if self.obs_type == "pixels_state":
             obs["pixels"] = self._render()
         return obs

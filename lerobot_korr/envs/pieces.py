@@ -29,6 +29,10 @@ LEG_MASS = 0.1
 TABLETOP_MASS = 0.4
 THREAD_PITCH = 0.005  # m of descent per full turn
 THREAD_TRAVEL = 0.005  # one full turn to screw a leg down
+THREAD_SPIN = 2 * np.pi * THREAD_TRAVEL / THREAD_PITCH  # rad of turning from engaged to screwed down
+# Thread friction: high enough that pressing down (through the pitch's lever) cannot back-drive the nut
+# below ~250 N, low enough that a gripped twist turns it easily.
+THREAD_FRICTION = 0.2
 N_LEGS = 4
 FIXTURE_HEIGHT = 0.035
 FIXTURE_THICKNESS = 0.02
@@ -65,14 +69,15 @@ def _octagon_ring(cx: float, cy: float, z0: float, z1: float, inner: float, wall
     for k in range(8):
         a = k * np.pi / 4
         geoms.append(
-            f'<geom name="{prefix}_{k}" class="shell" type="box" size="{wall / 2:.5f} {half_side:.5f} {hz:.5f}" '
+            f'<geom name="{prefix}_{k}" class="shell" type="box" '
+            f'size="{wall / 2:.5f} {half_side:.5f} {hz:.5f}" '
             f'pos="{cx + r * np.cos(a):.5f} {cy + r * np.sin(a):.5f} {zc:.5f}" euler="0 0 {a:.5f}"/>'
         )
     return "\n".join(geoms)
 
 
 def _holed_plate() -> str:
-    """The plate as boxes around four square openings; the octagonal collars inside them make the holes round."""
+    """The plate as boxes around four square openings; octagon rings inside them make the holes round."""
     h = TABLETOP_HALF
     # A square opening large enough for the octagon's outer boxes to fill its rim.
     s = HOLE_RADIUS + COLLAR_WALL
@@ -100,8 +105,6 @@ def _holed_plate() -> str:
 def _socket(j: int) -> str:
     cx, cy = SOCKETS[j]
     names = socket_names(j)
-    pitch_coef = THREAD_PITCH / (2 * np.pi)
-    max_spin = THREAD_TRAVEL / pitch_coef
     in_plate = _octagon_ring(cx, cy, -PLATE_HALF, PLATE_HALF, HOLE_RADIUS, COLLAR_WALL, f"socket{j}_hole")
     collar = _octagon_ring(
         cx, cy, PLATE_HALF, PLATE_HALF + COLLAR_HEIGHT, HOLE_RADIUS, COLLAR_WALL, f"socket{j}_collar"
@@ -112,14 +115,15 @@ def _socket(j: int) -> str:
     return f"""
 {in_plate}
 {collar}
-<geom name="{names.floor_geom}" class="floor" type="box" size="{HOLE_RADIUS:.5f} {HOLE_RADIUS:.5f} {floor_half:.5f}"
+<geom name="{names.floor_geom}" class="floor" type="box"
+      size="{HOLE_RADIUS:.5f} {HOLE_RADIUS:.5f} {floor_half:.5f}"
       pos="{cx:.5f} {cy:.5f} {-PLATE_HALF + floor_half:.5f}"/>
 <body name="{names.nut_body}" pos="{cx:.5f} {cy:.5f} {FLOOR_TOP:.5f}">
   <inertial pos="0 0 0" mass="0.02" diaginertia="1e-5 1e-5 1e-5"/>
   <joint name="{names.slide_joint}" type="slide" axis="0 0 1" range="{-THREAD_TRAVEL:.5f} 0" armature="0.05"
          damping="0.5"/>
-  <joint name="{names.spin_joint}" type="hinge" axis="0 0 1" range="{-max_spin:.5f} 0" armature="0.001"
-         frictionloss="0.01" damping="0.002"/>
+  <joint name="{names.spin_joint}" type="hinge" axis="0 0 1" range="{-THREAD_SPIN:.5f} 0" armature="0.001"
+         frictionloss="{THREAD_FRICTION}" damping="0.002"/>
 </body>"""
 
 

@@ -35,5 +35,7 @@ def random_force_torque(rng: np.random.Generator, level: RandomnessLevel, n: int
     """(n, 6) random forces and torques: uniform directions, magnitudes uniform up to the level's maxima."""
     directions = rng.normal(size=(n, 2, 3))
     directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
-    magnitudes = rng.uniform(0.0, 1.0, size=(n, 2, 1)) * np.array([level.max_force, level.max_torque])[:, None]
+    magnitudes = (
+        rng.uniform(0.0, 1.0, size=(n, 2, 1)) * np.array([level.max_force, level.max_torque])[:, None]
+    )
     return (directions * magnitudes).reshape(n, 6)

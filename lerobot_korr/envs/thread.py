@@ -94,5 +94,8 @@ class ScrewThreads:
         self.engaged[leg] = socket
 
     def screw_fraction(self, data: mujoco.MjData, socket: int) -> float:
-        """How far the socket's nut has descended, 0 (top) to 1 (screwed down)."""
-        return float(-data.qpos[self.slide_qpos[socket]] / pieces.THREAD_TRAVEL)
+        """How far the socket's nut has turned, 0 (just engaged) to 1 (screwed down).
+
+        Measured on the spin, not the descent: pressing down hard can stretch the soft coupling a little,
+        but only turning counts."""
+        return float(-data.qpos[self.spin_qpos[socket]] / pieces.THREAD_SPIN)

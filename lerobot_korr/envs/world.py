@@ -85,9 +85,11 @@ def world_xml(pieces: PieceXML, render_width: int = 128, render_height: int = 12
     {pieces.defaults}
   </default>
   <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.65 0.78" rgb2="0.15 0.18 0.22"
+             width="256" height="256"/>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.78 0.78 0.76" rgb2="0.72 0.72 0.70"
              width="256" height="256"/>
-    <material name="table" texture="grid" texrepeat="8 8" reflectance="0.05"/>
+    <material name="table" texture="grid" texrepeat="8 8" reflectance="0"/>
   </asset>
   <worldbody>
     <light pos="0.5 0 1.5" dir="0 0 -1" directional="true" diffuse="0.7 0.7 0.7"/>
@@ -130,7 +132,9 @@ class World:
         return np.concatenate([self.data.xpos[body_id], self.data.xquat[body_id]])
 
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.data.site_xpos[self.tcp_site].copy(), self.data.site_xmat[self.tcp_site].reshape(3, 3).copy()
+        return self.data.site_xpos[self.tcp_site].copy(), self.data.site_xmat[self.tcp_site].reshape(
+            3, 3
+        ).copy()
 
     def tcp_velocity(self) -> np.ndarray:
         """Linear (3) and angular (3) velocity of the gripper centre in the world frame."""

@@ -94,7 +94,9 @@ class SquareTableTask(Task):
 
 class OneLegTask(SquareTableTask):
     name = "one_leg"
-    description = "Push the square tabletop into the fixture corner, insert a leg into a corner socket and screw it in."
+    description = (
+        "Push the square tabletop into the fixture corner, insert a leg into a corner socket and screw it in."
+    )
     episode_length = 700
 
     def after_step(self) -> None:

@@ -1,0 +1,238 @@
+"""A vector env that runs several envs in each worker process.
+
+gymnasium's AsyncVectorEnv puts one env in each process and pays a pipe round trip (~1 ms here) per
+env per step; with a 2-4 ms physics step that overhead is large. Here each worker steps a slice of
+the envs in turn and answers with one message, so a step costs one round trip per worker.
+
+Semantics follow gymnasium's SAME_STEP autoreset (what LeRobot uses): where an episode ends, the
+returned observation already belongs to the next episode, `info["final_obs"]` holds the finished
+episode's last observation and `info["final_info"]["is_success"]` its success (rows valid where
+`info["_final_obs"]` is set).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import traceback
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+EnvFactory = Callable[[], gym.Env]
+
+
+def _stack(obs_list: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.stack([o[k] for o in obs_list]) for k in obs_list[0]}
+
+
+class _EnvSlice:
+    """The envs one worker owns, stepped in turn with autoreset."""
+
+    def __init__(self, factories: Sequence[EnvFactory]):
+        self.envs = [f() for f in factories]
+
+    def reset(self, seeds: Sequence[int | None], options: dict | None):
+        results = [env.reset(seed=s, options=options) for env, s in zip(self.envs, seeds, strict=True)]
+        obs = _stack([r[0] for r in results])
+        success = np.array([bool(r[1].get("is_success", False)) for r in results])
+        return obs, success
+
+    def step(self, actions: np.ndarray):
+        obs_list, final_obs_list = [], []
+        rewards = np.zeros(len(self.envs))
+        terminated = np.zeros(len(self.envs), dtype=bool)
+        truncated = np.zeros(len(self.envs), dtype=bool)
+        success = np.zeros(len(self.envs), dtype=bool)
+        for i, (env, action) in enumerate(zip(self.envs, actions, strict=True)):
+            obs, rewards[i], terminated[i], truncated[i], info = env.step(action)
+            success[i] = bool(info.get("is_success", False))
+            final_obs_list.append(obs)
+            if terminated[i] or truncated[i]:
+                obs, _ = env.reset()
+            obs_list.append(obs)
+        return _stack(obs_list), rewards, terminated, truncated, success, _stack(final_obs_list)
+
+    def call(self, name: str, args: tuple, kwargs: dict) -> list[Any]:
+        out = []
+        for env in self.envs:
+            attr = env.get_wrapper_attr(name)
+            out.append(attr(*args, **kwargs) if callable(attr) else attr)
+        return out
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def _dispatch(envs: _EnvSlice, cmd: str, payload: Any) -> Any:
+    if cmd == "reset":
+        return envs.reset(*payload)
+    if cmd == "step":
+        return envs.step(payload)
+    if cmd == "call":
+        return envs.call(*payload)
+    raise ValueError(f"unknown command {cmd!r}")
+
+
+def _worker(conn, factories: Sequence[EnvFactory]) -> None:
+    try:
+        envs = _EnvSlice(factories)
+    except Exception:  # noqa: BLE001 - report any construction failure to the parent
+        conn.send(("error", traceback.format_exc()))
+        conn.close()
+        return
+    conn.send(("ok", None))
+    while True:
+        cmd, payload = conn.recv()
+        if cmd == "close":
+            envs.close()
+            conn.send(("ok", None))
+            break
+        try:
+            conn.send(("ok", _dispatch(envs, cmd, payload)))
+        except Exception:  # noqa: BLE001 - the parent re-raises with the worker's traceback
+            conn.send(("error", traceback.format_exc()))
+    conn.close()
+
+
+class BatchedVectorEnv(VectorEnv):
+    """`num_envs` envs spread over `num_workers` processes (0 workers: all in this process)."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, env_fns: Sequence[EnvFactory], num_workers: int = 2, context: str = "forkserver"):
+        if len(env_fns) < 1:
+            raise ValueError("BatchedVectorEnv needs at least one env factory")
+        if num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+        self.num_envs = len(env_fns)
+        self.num_workers = min(num_workers, self.num_envs)
+        probe = env_fns[0]()
+        self.single_observation_space = probe.observation_space
+        self.single_action_space = probe.action_space
+        self.metadata = {**probe.metadata, "autoreset_mode": AutoresetMode.SAME_STEP}
+        self.render_mode = probe.render_mode
+        probe.close()
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.closed = False
+
+        if self.num_workers == 0:
+            self._local = _EnvSlice(env_fns)
+            self._slices = [slice(0, self.num_envs)]
+            return
+        self._local = None
+        bounds = np.linspace(0, self.num_envs, self.num_workers + 1).round().astype(int)
+        self._slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        ctx = mp.get_context(context)
+        self._conns, self._procs = [], []
+        for sl in self._slices:
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(child, list(env_fns[sl])), daemon=True)
+            proc.start()
+            child.close()
+            self._conns.append(parent)
+            self._procs.append(proc)
+        for conn in self._conns:
+            self._receive(conn)
+
+    def _receive(self, conn):
+        status, result = conn.recv()
+        if status == "error":
+            self.close(terminate=True)
+            raise RuntimeError(f"A furniture env worker failed:\n{result}")
+        return result
+
+    def _broadcast(self, cmd: str, payloads: Sequence[Any]) -> list[Any]:
+        if self._local is not None:
+            return [_dispatch(self._local, cmd, payloads[0])]
+        for conn, payload in zip(self._conns, payloads, strict=True):
+            conn.send((cmd, payload))
+        return [self._receive(conn) for conn in self._conns]
+
+    def reset(self, *, seed: int | Sequence[int | None] | None = None, options: dict | None = None):
+        if seed is None or isinstance(seed, int | np.integer):
+            seeds = [None if seed is None else int(seed) + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"got {len(seeds)} seeds for {self.num_envs} envs")
+        results = self._broadcast("reset", [(seeds[sl], options) for sl in self._slices])
+        obs = {k: np.concatenate([r[0][k] for r in results]) for k in results[0][0]}
+        return obs, {"is_success": np.concatenate([r[1] for r in results])}
+
+    def step(self, actions: np.ndarray):
+        actions = np.asarray(actions, dtype=np.float32)
+        if actions.shape[0] != self.num_envs:
+            raise ValueError(f"expected actions for {self.num_envs} envs, got shape {actions.shape}")
+        results = self._broadcast("step", [actions[sl] for sl in self._slices])
+        obs = {k: np.concatenate([r[0][k] for r in results]) for k in results[0][0]}
+        rewards = np.concatenate([r[1] for r in results])
+        terminated = np.concatenate([r[2] for r in results])
+        truncated = np.concatenate([r[3] for r in results])
+        success = np.concatenate([r[4] for r in results])
+        final_obs = {k: np.concatenate([r[5][k] for r in results]) for k in results[0][5]}
+        done = terminated | truncated
+        info = {
+            "is_success": success,
+            "final_obs": final_obs,
+            "_final_obs": done,
+            "final_info": {"is_success": success & done},
+            "_final_info": done,
+        }
+        return obs, rewards, terminated, truncated, info
+
+    def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+        results = self._broadcast("call", [(name, args, kwargs)] * len(self._slices))
+        return tuple(x for r in results for x in r)
+
+    def get_attr(self, name: str) -> tuple[Any, ...]:
+        return self.call(name)
+
+    def render(self):
+        return self.call("render")
+
+    def close(self, terminate: bool = False, **kwargs: Any) -> None:
+        if getattr(self, "closed", True):
+            return
+        self.closed = True
+        if self._local is not None:
+            self._local.close()
+            return
+        for conn, proc in zip(self._conns, self._procs, strict=True):
+            if not terminate and proc.is_alive():
+                try:
+                    conn.send(("close", None))
+                    conn.recv()
+                except (BrokenPipeError, EOFError):
+                    pass
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+            conn.close()
+
+
+class _Factory:
+    """A picklable env constructor (worker processes are started fresh, so lambdas would not travel)."""
+
+    def __init__(self, kwargs: dict[str, Any]):
+        self.kwargs = kwargs
+
+    def __call__(self) -> gym.Env:
+        from lerobot_korr.envs.furniture_env import FurnitureEnv
+
+        return FurnitureEnv(**self.kwargs)
+
+
+def make_vector_env(env_cfg, num_envs: int, num_workers: int | None = None) -> BatchedVectorEnv:
+    """`num_envs` furniture envs from a `FurnitureEnvConfig`; `num_workers` defaults to all cores."""
+    import os
+
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+    workers = (os.cpu_count() or 1) if num_workers is None else num_workers
+    return BatchedVectorEnv([_Factory(env_cfg.gym_kwargs) for _ in range(num_envs)], num_workers=workers)

@@ -1,0 +1,170 @@
+"""The furniture env through LeRobot: config parsing, make_env, the batched vector env, and datasets."""
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import draccus
+import gymnasium as gym
+import numpy as np
+import pytest
+from lerobot.envs.configs import EnvConfig
+from lerobot.envs.factory import make_env, make_env_config
+from lerobot.envs.utils import preprocess_observation
+
+from lerobot_korr.envs import GYM_ID, FurnitureEnvConfig, make_vector_env
+from lerobot_korr.scripts.collect_demos import CollectConfig, collect
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class _EnvOnly:
+    env: EnvConfig
+
+
+def test_cli_flags_build_the_furniture_config():
+    cfg = draccus.parse(
+        _EnvOnly,
+        args=["--env.type=furniture", "--env.task=one_leg", "--env.randomness=med", "--env.disturbance=true"],
+    )
+    assert isinstance(cfg.env, FurnitureEnvConfig)
+    assert (cfg.env.task, cfg.env.randomness, cfg.env.disturbance, cfg.env.fps) == (
+        "one_leg",
+        "med",
+        True,
+        10,
+    )
+    assert cfg.env.features["agent_pos"].shape == (16,)
+    assert cfg.env.features["environment_state"].shape == (42,)
+    assert cfg.env.features_map["agent_pos"] == "observation.state"
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "configs" / "env").glob("*.json")), ids=lambda p: p.stem)
+def test_ready_env_configs_parse(path):
+    cfg = draccus.parse(_EnvOnly, config_path=str(path), args=[])
+    expected = json.loads(path.read_text())["env"]
+    assert isinstance(cfg.env, FurnitureEnvConfig)
+    for key in ("task", "randomness", "disturbance", "episode_length"):
+        assert getattr(cfg.env, key) == expected[key]
+
+
+def test_config_refuses_unknown_names():
+    with pytest.raises(ValueError, match="valid tasks"):
+        FurnitureEnvConfig(task="chair")
+    with pytest.raises(ValueError, match="valid levels"):
+        FurnitureEnvConfig(randomness="extreme")
+
+
+def test_lerobot_make_env_builds_a_working_vector_env():
+    cfg = make_env_config("furniture", task="one_leg", randomness="low", episode_length=5)
+    envs = make_env(cfg, n_envs=2)
+    vec = envs["furniture"][0]
+    obs, info = vec.reset(seed=[0, 1])
+    batch = preprocess_observation(obs)
+    assert batch["observation.state"].shape == (2, 16)
+    assert batch["observation.environment_state"].shape == (2, 42)
+    assert list(vec.call("task")) == ["one_leg", "one_leg"]
+    assert vec.call("_max_episode_steps")[0] == 5
+    action = np.concatenate([obs["agent_pos"][:, :9], -np.ones((2, 1))], axis=1)
+    for _ in range(5):
+        obs, reward, terminated, truncated, info = vec.step(action)
+    assert truncated.all() and not info["is_success"].any()
+    vec.close()
+    assert GYM_ID in gym.registry
+
+
+def test_batched_vector_env_matches_single_envs_and_autoresets():
+    cfg = FurnitureEnvConfig(task="reach", episode_length=6)
+    local = make_vector_env(cfg, num_envs=3, num_workers=0)
+    workers = make_vector_env(cfg, num_envs=3, num_workers=2)
+    reference = gym.make(GYM_ID, **cfg.gym_kwargs)
+    try:
+        obs_l, _ = local.reset(seed=10)
+        obs_w, _ = workers.reset(seed=10)
+        obs_r, _ = reference.reset(seed=11)
+        np.testing.assert_array_equal(obs_l["environment_state"], obs_w["environment_state"])
+        np.testing.assert_array_equal(obs_w["environment_state"][1], obs_r["environment_state"])
+        rng = np.random.default_rng(0)
+        for step in range(1, 8):
+            action = np.concatenate(
+                [
+                    obs_w["agent_pos"][:, :3] + rng.normal(0, 0.01, (3, 3)),
+                    obs_w["agent_pos"][:, 3:9],
+                    np.ones((3, 1)),
+                ],
+                axis=1,
+            ).astype(np.float32)
+            obs_l, r_l, te_l, tr_l, info_l = local.step(action)
+            obs_w, r_w, te_w, tr_w, info_w = workers.step(action)
+            ref_obs, *_ = reference.step(action[1])
+            for key in obs_l:
+                np.testing.assert_array_equal(obs_l[key], obs_w[key])
+            if step < 6:
+                np.testing.assert_array_equal(obs_w["agent_pos"][1], ref_obs["agent_pos"])
+            if step == 6:
+                # Same-step autoreset: the finished episode's last observation is kept in final_obs.
+                assert tr_w.all() and info_w["_final_obs"].all()
+                np.testing.assert_array_equal(info_w["final_obs"]["agent_pos"][1], ref_obs["agent_pos"])
+                assert not np.array_equal(obs_w["agent_pos"][1], ref_obs["agent_pos"])
+        assert workers.call("task") == ("reach", "reach", "reach")
+    finally:
+        local.close()
+        workers.close()
+        reference.close()
+
+
+def test_worker_errors_surface_with_their_cause():
+    vec = make_vector_env(FurnitureEnvConfig(), num_envs=2, num_workers=1)
+    obs, _ = vec.reset(seed=0)
+    action = np.concatenate([obs["agent_pos"][:, :9], -np.ones((2, 1))], axis=1)
+    action[1, 0] = np.nan
+    with pytest.raises(RuntimeError, match="NaN or infinite"):
+        vec.step(action)
+    vec.close()
+
+
+def test_expert_dataset_round_trip(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_korr.envs.furniture_env import FurnitureEnv
+
+    root = tmp_path / "demos"
+    cfg = CollectConfig(
+        task="reach", num_episodes=3, seed=5, repo_id="local/reach_test", root=str(root), num_workers=1
+    )
+    summary = collect(cfg)
+    assert summary["success_rate"] == 1.0 and summary["kept"] == 3 and summary["dropped"] == 0
+    with pytest.raises(FileExistsError, match="overwrite"):
+        collect(cfg)
+
+    ds = LeRobotDataset("local/reach_test", root=root)
+    assert ds.num_episodes == 3 and ds.num_frames == summary["frames"]
+    assert ds.meta.info.codebase_version == "v3.0"
+    assert ds.features["observation.environment_state"]["shape"] == (42,)
+    first = ds[0]
+    env = FurnitureEnv(task="reach")
+    obs, _ = env.reset(seed=5)
+    np.testing.assert_allclose(first["observation.state"].numpy(), obs["agent_pos"], atol=1e-6)
+    np.testing.assert_allclose(
+        first["observation.environment_state"].numpy(), obs["environment_state"], atol=1e-6
+    )
+    last = ds[ds.meta.episodes["dataset_to_index"][0] - 1]
+    assert bool(last["next.success"]) and bool(last["next.done"])
+    assert first["task"] == env.task_description
+
+
+def test_failed_episodes_are_dropped_unless_kept(tmp_path):
+    # With a 3-step cap the reach expert cannot arrive: every episode fails.
+    cfg = CollectConfig(
+        task="reach",
+        num_episodes=2,
+        episode_length=3,
+        repo_id="local/fail",
+        root=str(tmp_path / "a"),
+        num_workers=1,
+    )
+    summary = collect(cfg)
+    assert summary["success_rate"] == 0.0 and summary["kept"] == 0 and summary["dropped"] == 2
+    kept = collect(CollectConfig(**{**cfg.__dict__, "root": str(tmp_path / "b"), "keep_failed": True}))
+    assert kept["kept"] == 2 and kept["frames"] == 6
