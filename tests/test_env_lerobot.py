@@ -1,6 +1,8 @@
 """The furniture env through LeRobot: config parsing, make_env, the batched vector env, and datasets."""
 
 import json
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -168,3 +170,70 @@ def test_failed_episodes_are_dropped_unless_kept(tmp_path):
     assert summary["success_rate"] == 0.0 and summary["kept"] == 0 and summary["dropped"] == 2
     kept = collect(CollectConfig(**{**cfg.__dict__, "root": str(tmp_path / "b"), "keep_failed": True}))
     assert kept["kept"] == 2 and kept["frames"] == 6
+
+
+def test_plugin_discovery_registers_the_env_type_in_a_fresh_process():
+    # Only LeRobot's own loader runs: the installed distribution's name prefix must be enough.
+    code = (
+        "import sys\n"
+        "from lerobot.utils.import_utils import register_third_party_plugins\n"
+        "assert 'lerobot_korr' not in sys.modules\n"
+        "register_third_party_plugins()\n"
+        "from lerobot.envs.configs import EnvConfig\n"
+        "from lerobot.configs.policies import PreTrainedConfig\n"
+        "assert 'furniture' in EnvConfig.get_known_choices(), EnvConfig.get_known_choices()\n"
+        "assert 'korr' in PreTrainedConfig.get_known_choices()\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+@pytest.mark.slow
+def test_stock_lerobot_eval_runs_a_diffusion_policy_on_async_furniture_envs(tmp_path):
+    from policy_fixtures import make_diffusion_base
+
+    base = make_diffusion_base(tmp_path / "dp")
+    out = tmp_path / "eval"
+    cli = Path(sys.executable).parent / "lerobot-eval"
+    subprocess.run(
+        [
+            str(cli),
+            f"--policy.path={base}",
+            "--policy.device=cpu",
+            "--env.type=furniture",
+            "--env.task=one_leg",
+            "--env.episode_length=10",
+            "--eval.n_episodes=4",
+            "--eval.batch_size=4",
+            "--eval.use_async_envs=true",
+            f"--output_dir={out}",
+        ],
+        check=True,
+        timeout=600,
+        cwd=tmp_path,
+    )
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 4
+    # A random policy never assembles the table: the env reports failure rather than LeRobot's default.
+    assert info["overall"]["pc_success"] == 0.0
+    assert list((out / "videos").rglob("*.mp4"))
+
+
+def test_dataset_with_camera_images(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "with_images"
+    cfg = CollectConfig(
+        task="reach",
+        num_episodes=1,
+        repo_id="local/reach_images",
+        root=str(root),
+        images=True,
+        image_width=64,
+        image_height=48,
+        num_workers=1,
+    )
+    summary = collect(cfg)
+    ds = LeRobotDataset("local/reach_images", root=root)
+    frame = ds[summary["frames"] - 1]
+    assert frame["observation.image"].shape == (3, 48, 64)
+    assert float(frame["observation.image"].std()) > 0.02
