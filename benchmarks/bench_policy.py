@@ -12,6 +12,8 @@ last, which is the least disturbed by other load: korr adds at most 10% to the b
     python benchmarks/bench_policy.py                       # a paper-sized diffusion base (Table 5)
     python benchmarks/bench_policy.py --base-path outputs/dp/pretrained_model --batch-sizes 1 16
     python benchmarks/bench_policy.py --json results/bench_policy.json
+    python benchmarks/bench_policy.py --threads 1   # on a shared CPU: multi-threaded small ops stall
+                                                    # when other processes hold the cores
 
 Without --base-path a randomly initialized diffusion base with the paper's architecture is built in a
 temp dir (weights don't change the cost): U-Net down_dims (256, 512, 1024), horizon 32, 8 executed
@@ -70,6 +72,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 16])
     parser.add_argument("--chunks", type=int, default=6, help="timed chunks per policy (interleaved)")
+    parser.add_argument("--warmup-chunks", type=int, default=1, help="untimed chunks per batch size")
     parser.add_argument("--num-inference-steps", type=int, default=16, help="for the built base")
     parser.add_argument("--dynamics", default="koopman", choices=["koopman", "none", "mlp"])
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
@@ -143,14 +146,20 @@ def main(argv: list[str] | None = None) -> dict:
             f"{'added ms':>8} | {'overhead':>8}"
         )
         n_exec = int(base_cfg.n_action_steps)
+        # Warm both paths up at every batch size first (allocator, kernel selection, first-call costs).
         for batch in args.batch_sizes:
             observations = [observation(batch, step, state_dims) for step in range(n_exec)]
             base.reset()
             korr.reset()
-            # Warm-up chunk for both paths (allocator, first-call overheads), then alternate chunk by chunk
-            # so that load from other processes hits both alike. Both refill every n_action_steps steps.
-            time_chunk(base_step, observations)
-            time_chunk(korr_step, observations)
+            for _ in range(args.warmup_chunks):
+                time_chunk(base_step, observations)
+                time_chunk(korr_step, observations)
+        for batch in args.batch_sizes:
+            observations = [observation(batch, step, state_dims) for step in range(n_exec)]
+            # Alternate chunk by chunk so that load from other processes hits both alike; both refill
+            # their queues every n_action_steps steps.
+            base.reset()
+            korr.reset()
             base_chunks, korr_chunks = [], []
             for _ in range(args.chunks):
                 base_chunks.append(time_chunk(base_step, observations))
