@@ -35,7 +35,9 @@ def _episode(args: tuple[str, str, bool, int]) -> tuple[bool, int]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--task", default="one_leg")
     parser.add_argument("--levels", nargs="+", default=["low", "med"])
     parser.add_argument("--episodes", type=int, default=100)
