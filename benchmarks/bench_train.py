@@ -98,7 +98,10 @@ def main() -> None:
             cfg = KORRTrainConfig(
                 env=env_cfg,
                 policy=policy.config,
-                ppo=PPOConfig(update_epochs=args.update_epochs, num_minibatches=args.num_minibatches),
+                # No KL early stop: time every configured epoch (the worst case of an iteration).
+                ppo=PPOConfig(
+                    update_epochs=args.update_epochs, num_minibatches=args.num_minibatches, target_kl=None
+                ),
                 num_envs=n,
                 num_workers=args.num_workers,
                 steps_per_iteration=args.steps,

@@ -175,6 +175,7 @@ def test_observation_of_the_wrong_shape_or_missing_key(base_dir):
         ({"obs_lift_dim": 0}, "obs_lift_dim must be a positive integer"),
         ({"obs_lift_dim": -8}, "obs_lift_dim must be a positive integer"),
         ({"action_scale": 0.0}, "action_scale must be a finite positive number"),
+        ({"state_clip": 0.0}, "state_clip must be a finite positive number"),
         ({"action_scale": -0.1}, "action_scale must be a finite positive number"),
         ({"action_scale": float("inf")}, "action_scale must be a finite positive number"),
         ({"dynamics": "linear"}, "dynamics must be one of"),

@@ -57,6 +57,18 @@ def perturb_residual(policy: KORRPolicy, seed: int = 0, std: float = 0.3) -> Non
                 module.weight.copy_(torch.randn(module.weight.shape, generator=generator) * std)
 
 
+def test_state_is_clipped_against_degenerate_base_stats(base_dir):
+    korr = make_korr(base_dir, state_clip=3.0)
+    obs = random_observation(4)
+    inside = korr.state_vector(obs)
+    far = {k: v * 1e4 for k, v in obs.items()}  # far outside the base's data range
+    x = korr.state_vector(far)
+    assert x.abs().max() <= 3.0 and (x.abs() == 3.0).any()
+    normalized = korr.base_preprocessor(dict(obs))
+    unclipped = torch.cat([normalized[k] for k in korr.state_keys], dim=-1)
+    assert torch.equal(inside, unclipped.clamp(-3.0, 3.0))
+
+
 @pytest.mark.parametrize("dynamics", ["koopman", "none", "mlp"])
 def test_zero_initialized_residual_reproduces_base_actions_exactly(base_dir, dynamics):
     korr = make_korr(base_dir, dynamics=dynamics)

@@ -13,6 +13,7 @@ episode's last observation and `info["final_info"]["is_success"]` its success (r
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -79,6 +80,8 @@ def _dispatch(envs: _EnvSlice, cmd: str, payload: Any) -> Any:
 
 
 def _worker(conn, factories: Sequence[EnvFactory]) -> None:
+    # Ctrl-C reaches the whole process group; the parent decides how to stop (a trainer saves first).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         envs = _EnvSlice(factories)
     except Exception:  # noqa: BLE001 - report any construction failure to the parent

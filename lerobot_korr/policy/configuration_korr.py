@@ -43,6 +43,9 @@ class KORRConfig(PreTrainedConfig):
         detach_dynamics_from_rl: True is the paper's "w/o bkp" ablation: RL gradients do not reach the
             dynamics (the actor input is detached).
         goal_conditioned: append a goal (set with `KORRPolicy.set_goal`) to the actor input.
+        state_clip: the residual, critic and dynamics see the state normalized with the base's stats and
+            clipped to [-state_clip, state_clip]. Features that are nearly constant in the base's data
+            (a fixed fixture's quaternion, say) have tiny stats and would otherwise blow up to hundreds.
 
     Residual actor and critic (Table 7):
         action_scale: executed action = base + action_scale * residual, in the base's normalized action space.
@@ -71,6 +74,7 @@ class KORRConfig(PreTrainedConfig):
     mlp_dynamics_hidden_dim: int = 256
     detach_dynamics_from_rl: bool = False
     goal_conditioned: bool = False
+    state_clip: float = 10.0
 
     # Residual actor.
     action_scale: float = 0.1
@@ -137,7 +141,13 @@ class KORRConfig(PreTrainedConfig):
         self.lift_hidden_dims = tuple(self.lift_hidden_dims)
         if any((not isinstance(d, int)) or d <= 0 for d in self.lift_hidden_dims):
             problems.append(f"lift_hidden_dims must be positive integers, got {self.lift_hidden_dims!r}")
-        positive_floats = ("action_scale", "koopman_init_std", "koopman_max_spectral_norm", "optimizer_lr")
+        positive_floats = (
+            "action_scale",
+            "koopman_init_std",
+            "koopman_max_spectral_norm",
+            "optimizer_lr",
+            "state_clip",
+        )
         for name in positive_floats:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and value > 0 and value != float("inf")):

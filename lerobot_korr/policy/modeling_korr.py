@@ -524,8 +524,11 @@ class KORRPolicy(PreTrainedPolicy):
                 step.__post_init__()
         self._preprocessor_device = device
 
-    def _state_from_normalized(self, normalized: dict[str, Tensor]) -> Tensor:
-        return torch.cat([normalized[k].flatten(start_dim=1).float() for k in self.state_keys], dim=-1)
+    def _state_from_normalized(self, normalized: dict[str, Tensor], frame: int | None = None) -> Tensor:
+        """Flat clipped state in `state_keys` order; `frame` picks one step of (B, T, D) inputs."""
+        parts = [normalized[k] if frame is None else normalized[k][:, frame] for k in self.state_keys]
+        x = torch.cat([p.flatten(start_dim=1).float() for p in parts], dim=-1)
+        return x.clamp(-self.config.state_clip, self.config.state_clip)
 
     def _device(self) -> torch.device:
         return self.actor_log_std.device
@@ -761,8 +764,8 @@ class KORRPolicy(PreTrainedPolicy):
         normalized = self.base_preprocessor(
             {**{k: v.to(device) for k, v in raw.items()}, ACTION: action.to(device)}
         )
-        x = torch.cat([normalized[k][:, 0].flatten(1) for k in self.state_keys], dim=-1).float()
-        x_next = torch.cat([normalized[k][:, 1].flatten(1) for k in self.state_keys], dim=-1).float()
+        x = self._state_from_normalized(normalized, frame=0)
+        x_next = self._state_from_normalized(normalized, frame=1)
         for name, tensor in (("state", x), ("next state", x_next), ("action", normalized[ACTION])):
             if not bool(torch.isfinite(tensor).all()):
                 raise ValueError(f"the training batch's {name} contains NaN or infinite values")

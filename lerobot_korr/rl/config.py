@@ -1,0 +1,309 @@
+"""Configuration of `lerobot-korr-train`, parsed with draccus like `lerobot-train`'s `TrainPipelineConfig`.
+
+Every PPO hyper-parameter is a field of `PPOConfig`; the defaults are ResiP's published settings
+(Ankile et al. 2024), which the KORR paper keeps (its Table 7 lists the residual/critic network settings,
+which live on the policy's `KORRConfig`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import draccus
+from lerobot import envs
+from lerobot.configs.default import WandBConfig
+from lerobot.configs.policies import PreTrainedConfig
+
+TRAIN_CONFIG_NAME = "train_config.json"
+
+# Policy fields that change parameter shapes or the set of parameters: a checkpoint written with one value
+# cannot be resumed with another. (Other fields, e.g. `action_scale`, only change behaviour.)
+SHAPE_DEFINING_POLICY_FIELDS = (
+    "type",
+    "base_policy_path",
+    "base_policy_revision",
+    "dynamics",
+    "obs_lift_dim",
+    "lift_hidden_dims",
+    "koopman_operator",
+    "mlp_dynamics_hidden_dim",
+    "goal_conditioned",
+    "learn_std",
+    "actor_hidden_size",
+    "actor_num_layers",
+    "actor_bias_on_last_layer",
+    "critic_hidden_size",
+    "critic_num_layers",
+)
+# Trainer fields that shape the saved training state (the reward normalizer's per-env return tracker).
+SHAPE_DEFINING_TRAIN_FIELDS = ("num_envs", "ppo.normalize_reward")
+
+
+@dataclass
+class PPOConfig:
+    """PPO (appendix G of the paper) with ResiP's defaults."""
+
+    # Discount factor. Close to 1 because the reward is sparse and episodes are hundreds of steps long.
+    gamma: float = 0.999
+    # GAE lambda: the bias/variance trade-off of the advantage estimate.
+    gae_lambda: float = 0.95
+    # PPO clipping range epsilon of the probability ratio.
+    clip_coef: float = 0.2
+    # Also clip the value update around the rollout-time value (CleanRL's `clip_vloss`); ResiP leaves it off.
+    clip_vloss: bool = False
+    # Weight c1 of the value loss E[(V(x_t) - V_hat_t)^2].
+    vf_coef: float = 1.0
+    # Weight c2 of the entropy bonus. 0 because the residual's std is fixed (`learn_std=false`).
+    ent_coef: float = 0.0
+    # Weight of the Koopman (or MLP) dynamics prediction loss, added to the PPO loss on the same minibatch.
+    dynamics_coef: float = 1.0
+    # Normalize advantages to zero mean and unit std within each minibatch.
+    norm_adv: bool = True
+    # Scale rewards by a running std of the discounted return (gymnasium's NormalizeReward).
+    normalize_reward: bool = False
+    # Clip on normalized rewards when `normalize_reward` is on.
+    reward_clip: float = 10.0
+    # Gradient-norm clipping, applied to the actor (with dynamics) and the critic parameters separately.
+    max_grad_norm: float = 1.0
+    # Stop an iteration's update epochs early once the approximate KL to the rollout policy exceeds this.
+    # `None` disables early stopping.
+    target_kl: float | None = 0.1
+    # Passes over the rollout buffer per iteration.
+    update_epochs: int = 50
+    # Minibatches per epoch; the minibatch size is num_envs * steps_per_iteration / num_minibatches.
+    num_minibatches: int = 1
+    # AdamW learning rates: the actor group also holds the dynamics model.
+    lr_actor: float = 3e-4
+    lr_critic: float = 5e-3
+    # AdamW weight decay for both groups.
+    weight_decay: float = 1e-6
+    # Linear learning-rate warm-up length, in iterations, then a cosine decay to `min_lr_ratio * lr`
+    # at the last iteration.
+    warmup_iterations_actor: int = 10
+    warmup_iterations_critic: int = 10
+    min_lr_ratio: float = 0.0
+    # Train only the critic for this many first iterations (the actor's lr is 0), so that early advantages
+    # come from a value function that has seen the base policy's returns.
+    critic_only_iterations: int = 0
+
+    def __post_init__(self) -> None:
+        problems: list[str] = []
+        for name in ("gamma", "gae_lambda"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                problems.append(f"ppo.{name} must be in [0, 1], got {getattr(self, name)}")
+        for name in ("clip_coef", "lr_actor", "lr_critic", "max_grad_norm", "reward_clip"):
+            if not getattr(self, name) > 0:
+                problems.append(f"ppo.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("vf_coef", "ent_coef", "dynamics_coef", "weight_decay", "min_lr_ratio"):
+            if getattr(self, name) < 0:
+                problems.append(f"ppo.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("update_epochs", "num_minibatches"):
+            if getattr(self, name) < 1:
+                problems.append(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("warmup_iterations_actor", "warmup_iterations_critic", "critic_only_iterations"):
+            if getattr(self, name) < 0:
+                problems.append(f"ppo.{name} must be >= 0, got {getattr(self, name)}")
+        if self.target_kl is not None and self.target_kl <= 0:
+            problems.append(f"ppo.target_kl must be > 0 or null, got {self.target_kl}")
+        if problems:
+            raise ValueError("Invalid PPO config: " + "; ".join(problems))
+
+
+@dataclass
+class RLEvalConfig:
+    """Periodic evaluation with the deterministic residual (its mean) on a fixed set of seeds."""
+
+    # Evaluate every N iterations and after the last one; 0 disables evaluation (and so the best checkpoint).
+    freq: int = 10
+    # Also evaluate before the first update: the refined policy then equals the base policy (the residual's
+    # last layer starts at zero), so this row is the base's success rate.
+    at_start: bool = True
+    # Episodes per evaluation, run on seeds `seed, seed + 1, ..., seed + n_episodes - 1`.
+    n_episodes: int = 32
+    seed: int = 1_000_000
+    # Parallel eval envs; `None` uses the training `num_envs`. The undisturbed evaluation reuses the training
+    # vector env when this equals `num_envs`.
+    num_envs: int | None = None
+    # Also evaluate with the env's disturbances on (the paper's "w/" columns), in a second vector env.
+    with_disturbance: bool = False
+    # Which evaluation picks the kept best checkpoint: "clean" (w/o disturbances, as the paper reports) or
+    # "disturbed".
+    select_best_by: str = "clean"
+
+    def __post_init__(self) -> None:
+        if self.freq < 0:
+            raise ValueError(f"eval.freq must be >= 0, got {self.freq}")
+        if self.n_episodes < 1:
+            raise ValueError(f"eval.n_episodes must be >= 1, got {self.n_episodes}")
+        if self.num_envs is not None and self.num_envs < 1:
+            raise ValueError(f"eval.num_envs must be >= 1 or null, got {self.num_envs}")
+        if self.select_best_by not in ("clean", "disturbed"):
+            raise ValueError(
+                f"eval.select_best_by must be 'clean' or 'disturbed', got {self.select_best_by!r}"
+            )
+        if self.select_best_by == "disturbed" and not self.with_disturbance:
+            raise ValueError("eval.select_best_by='disturbed' needs eval.with_disturbance=true")
+
+
+@dataclass
+class KORRTrainConfig:
+    """`lerobot-korr-train`: refine a frozen base policy online with a PPO-trained `korr` residual."""
+
+    # The simulation to train in (`--env.type=furniture --env.task=one_leg --env.randomness=low`).
+    env: envs.EnvConfig
+    # The `korr` policy (`--policy.type=korr --policy.base_policy_path=<repo or dir> --policy.dynamics=...`).
+    policy: PreTrainedConfig | None = None
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    eval: RLEvalConfig = field(default_factory=RLEvalConfig)
+    wandb: WandBConfig = field(default_factory=WandBConfig)
+    # Run directory. An existing one is refused unless `resume=true`.
+    output_dir: Path | None = None
+    job_name: str | None = None
+    # Continue the run in `output_dir` from its last checkpoint. The config given now must agree with the
+    # saved one on every shape-defining field; other fields (e.g. `num_iterations`) may change.
+    resume: bool = False
+    # Seeds torch/numpy/random and the training env resets (iteration i resets env k with
+    # `seed + i * num_envs + k`).
+    seed: int = 1000
+    # Parallel training envs and the worker processes they are spread over (several envs per worker;
+    # 0 steps them in the trainer process).
+    num_envs: int = 16
+    num_workers: int = 2
+    # Env steps per env per iteration; `None` uses the env's `episode_length` (one full episode, as ResiP).
+    steps_per_iteration: int | None = None
+    # Reset all envs (with fresh seeds) at the start of every iteration, as ResiP does. This also makes a
+    # resumed run continue exactly like an uninterrupted one. With `false`, episodes run across iterations.
+    reset_envs_each_iteration: bool = True
+    # PPO iterations (rollout + update) of the whole run.
+    num_iterations: int = 1000
+    # Write a checkpoint every N iterations (and at the end, on Ctrl-C and on a non-finite loss).
+    save_freq: int = 10
+    # Keep only the N most recent periodic checkpoints (0 keeps all). The best one is kept separately.
+    keep_last_n_checkpoints: int = 3
+    # Threads for torch in the trainer process (`None` leaves torch's default, one per core). The env
+    # workers are separate processes busy on the other cores: with small batched MLP/UNet inference, more
+    # trainer threads mostly spin against them (measured ~8x slower with 2 threads on a loaded 2-core box).
+    torch_num_threads: int | None = 1
+
+    def validate(self) -> None:
+        """Fill derived defaults and check cross-field constraints (called by the trainer, like LeRobot's)."""
+        if self.policy is None:
+            raise ValueError("A policy is required: pass --policy.type=korr --policy.base_policy_path=...")
+        if self.policy.type != "korr":
+            raise ValueError(
+                f"lerobot-korr-train trains `korr` policies, got --policy.type={self.policy.type}"
+            )
+        if getattr(self.policy, "base_policy_path", None) is None:
+            raise ValueError(
+                "--policy.base_policy_path is required (a Hub repo id or a local checkpoint dir)"
+            )
+        for name in ("num_envs", "num_iterations", "save_freq"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_workers < 0:
+            raise ValueError(
+                f"num_workers must be >= 0 (0 steps the envs in the trainer process), got {self.num_workers}"
+            )
+        if self.keep_last_n_checkpoints < 0:
+            raise ValueError(f"keep_last_n_checkpoints must be >= 0, got {self.keep_last_n_checkpoints}")
+        if self.steps_per_iteration is None:
+            episode_length = env_episode_length(self.env)
+            if episode_length is None:
+                raise ValueError("steps_per_iteration is required for envs without an `episode_length`")
+            self.steps_per_iteration = episode_length
+        if self.steps_per_iteration < 1:
+            raise ValueError(f"steps_per_iteration must be >= 1, got {self.steps_per_iteration}")
+        batch = self.num_envs * self.steps_per_iteration
+        if batch % self.ppo.num_minibatches != 0:
+            raise ValueError(
+                f"num_envs * steps_per_iteration = {batch} is not divisible by "
+                f"ppo.num_minibatches = {self.ppo.num_minibatches}"
+            )
+        if self.policy.push_to_hub and not self.policy.repo_id:
+            raise ValueError("'repo_id' argument missing. Please specify it to push the model to the hub.")
+        if not self.job_name:
+            self.job_name = f"{self.env.type}_{getattr(self.env, 'task', None)}_korr_{self.policy.dynamics}"
+        if self.output_dir is None:
+            now = dt.datetime.now()
+            self.output_dir = Path("outputs/train") / f"{now:%Y-%m-%d}/{now:%H-%M-%S}_{self.job_name}"
+        self.output_dir = Path(self.output_dir)
+        if not self.resume and self.output_dir.is_dir() and any(self.output_dir.iterdir()):
+            raise FileExistsError(
+                f"Output directory {self.output_dir} already exists and resume is False. "
+                "Pass --resume=true to continue that run, or choose another --output_dir."
+            )
+
+    @property
+    def batch_size(self) -> int:
+        """Transitions per iteration (the PPO buffer size)."""
+        assert self.steps_per_iteration is not None, "call validate() first"
+        return self.num_envs * self.steps_per_iteration
+
+    def to_dict(self) -> dict[str, Any]:
+        return draccus.encode(self)  # type: ignore[no-any-return]
+
+    def save(self, path: Path) -> None:
+        with open(path, "w") as f, draccus.config_type("json"):
+            draccus.dump(self, f, indent=4)
+
+    @classmethod
+    def load(cls, path: Path) -> KORRTrainConfig:
+        with draccus.config_type("json"):
+            return draccus.parse(cls, str(path), args=[])
+
+
+def env_episode_length(env_cfg: Any) -> int | None:
+    """The env's episode cap: its `episode_length`, or for the furniture env (where `None` means the
+    task's own cap) the task's."""
+    length = getattr(env_cfg, "episode_length", None)
+    if length is None and getattr(env_cfg, "type", None) == "furniture":
+        from lerobot_korr.envs.tasks import TASKS
+
+        task = TASKS.get(str(env_cfg.task))
+        length = getattr(task, "episode_length", None)
+    return None if length is None else int(length)
+
+
+def _get(config: Any, dotted: str) -> Any:
+    value = config
+    for part in dotted.split("."):
+        value = getattr(value, part, None) if not isinstance(value, dict) else value.get(part)
+    return value
+
+
+def _canonical_path(value: Any) -> Any:
+    # The policy records a local base as an absolute path; a relative CLI path to the same dir is no change.
+    if isinstance(value, str) and Path(value).expanduser().is_dir():
+        return str(Path(value).expanduser().resolve())
+    return value
+
+
+def shape_field_changes(saved: KORRTrainConfig, current: KORRTrainConfig) -> list[str]:
+    """Names (dotted, e.g. `policy.obs_lift_dim`) of shape-defining fields whose values differ."""
+    changed = []
+    for name in SHAPE_DEFINING_POLICY_FIELDS:
+        old, new = _get(saved.policy, name), _get(current.policy, name)
+        if isinstance(old, list | tuple) and isinstance(new, list | tuple):
+            old, new = list(old), list(new)
+        if name == "base_policy_path":
+            old, new = _canonical_path(old), _canonical_path(new)
+        if name == "base_policy_revision" and new is None:
+            # The saved config pins the commit it resolved; "unspecified" now means the same base.
+            continue
+        if old != new:
+            changed.append(f"policy.{name} (checkpoint: {old!r}, now: {new!r})")
+    for name in SHAPE_DEFINING_TRAIN_FIELDS:
+        old, new = _get(saved, name), _get(current, name)
+        if old != new:
+            changed.append(f"{name} (checkpoint: {old!r}, now: {new!r})")
+    return changed
+
+
+def replace_env(env_cfg: envs.EnvConfig, **changes: Any) -> envs.EnvConfig:
+    """A copy of an env config with some fields changed (e.g. `disturbance=True` for the eval env)."""
+    valid = {f.name for f in dataclasses.fields(env_cfg)}
+    return dataclasses.replace(env_cfg, **{k: v for k, v in changes.items() if k in valid})

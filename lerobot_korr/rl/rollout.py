@@ -1,0 +1,239 @@
+"""Stepping the vector env with the frozen base and the residual: training rollouts and deterministic
+evaluation. All policy calls are batched over the envs (one base inference per step for all of them)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from lerobot.envs.utils import preprocess_observation
+from torch import Tensor
+
+from lerobot_korr.rl.buffer import RolloutBuffer
+from lerobot_korr.rl.normalize import RewardNormalizer
+
+
+class NonFiniteError(RuntimeError):
+    """A NaN/inf observation or loss: training stops (after saving a checkpoint) instead of continuing."""
+
+
+class RolloutInterrupted(Exception):
+    """A stop was requested (Ctrl-C) in the middle of a rollout."""
+
+
+def observation_to_batch(obs: Mapping[str, Any], device: torch.device | str) -> dict[str, Tensor]:
+    """Raw vector-env observation (numpy, env keys) -> LeRobot batch (`observation.state`, ...)."""
+    arrays = {k: np.ascontiguousarray(v) for k, v in obs.items() if isinstance(v, np.ndarray)}
+    batch = preprocess_observation(arrays)
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def _select_rows(obs: Mapping[str, Any], rows: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: np.asarray(v)[rows] for k, v in obs.items() if isinstance(v, np.ndarray)}
+
+
+def check_finite_observation(batch: Mapping[str, Tensor], where: str) -> None:
+    for key, value in batch.items():
+        if not torch.isfinite(value).all():
+            bad = (~torch.isfinite(value)).reshape(value.shape[0], -1).any(dim=1).nonzero().flatten().tolist()
+            raise NonFiniteError(f"non-finite values in observation '{key}' of envs {bad} ({where})")
+
+
+@dataclass
+class EpisodeStats:
+    """Episodes that finished during a rollout (or an evaluation)."""
+
+    returns: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    successes: list[bool] = field(default_factory=list)
+
+    @property
+    def count(self) -> int:
+        return len(self.returns)
+
+    @property
+    def success_rate(self) -> float:
+        return float(np.mean(self.successes)) if self.successes else float("nan")
+
+    @property
+    def mean_return(self) -> float:
+        return float(np.mean(self.returns)) if self.returns else float("nan")
+
+    @property
+    def mean_length(self) -> float:
+        return float(np.mean(self.lengths)) if self.lengths else float("nan")
+
+
+@torch.no_grad()
+def policy_step(
+    policy: Any, batch: dict[str, Tensor], deterministic: bool
+) -> tuple[Tensor, Tensor, Any, Tensor, np.ndarray]:
+    """One batched decision: state x, base action, residual sample/value, executed action, raw env action."""
+    if hasattr(policy, "normalized_inputs"):
+        # One pass of the base pre-processor for both.
+        x, a_base = policy.normalized_inputs(batch)
+    else:
+        x = policy.state_vector(batch)
+        a_base = policy.base_action(batch)
+    out = policy.get_action_and_value(x, a_base, deterministic=deterministic)
+    a_exe = policy.executed_action(a_base, out.residual)
+    env_action = policy.unnormalize_action(a_exe).detach().cpu().numpy().astype(np.float32)
+    return x, a_base, out, a_exe, env_action
+
+
+class RolloutCollector:
+    """Keeps the training vector env's current observation and the per-env episode counters across calls."""
+
+    def __init__(
+        self,
+        vec_env: Any,
+        policy: Any,
+        num_envs: int,
+        device: torch.device | str,
+        gamma: float,
+        gae_lambda: float,
+        reward_normalizer: RewardNormalizer,
+    ) -> None:
+        self.vec_env, self.policy, self.num_envs = vec_env, policy, num_envs
+        self.device, self.gamma, self.gae_lambda = device, gamma, gae_lambda
+        self.reward_normalizer = reward_normalizer
+        self.obs: Mapping[str, Any] | None = None
+        self.needs_reset = True
+        self._ep_return = np.zeros(num_envs, dtype=np.float64)
+        self._ep_length = np.zeros(num_envs, dtype=np.int64)
+        self._ep_success = np.zeros(num_envs, dtype=bool)
+
+    def reset(self, seed: int | None) -> Mapping[str, Any]:
+        self.obs, _ = self.vec_env.reset(seed=seed)
+        self.policy.reset()
+        self.reward_normalizer.reset_returns()
+        self._ep_return[:] = 0
+        self._ep_length[:] = 0
+        self._ep_success[:] = False
+        self.needs_reset = False
+        return self.obs
+
+    def collect(
+        self,
+        buffer: RolloutBuffer,
+        should_stop: Callable[[], bool] = lambda: False,
+        on_step: Callable[[int], None] | None = None,
+    ) -> EpisodeStats:
+        """Fill `buffer` with `buffer.num_steps` steps of every env and close it (x_next, GAE)."""
+        if self.obs is None or self.needs_reset:
+            raise RuntimeError("call reset() before collect()")
+        policy = self.policy
+        stats = EpisodeStats()
+        buffer.reset()
+        for t in range(buffer.num_steps):
+            if should_stop():
+                raise RolloutInterrupted(f"stop requested at rollout step {t}")
+            batch = observation_to_batch(self.obs, self.device)
+            check_finite_observation(batch, f"rollout step {t}")
+            x, a_base, out, a_exe, env_action = policy_step(policy, batch, deterministic=False)
+            try:
+                next_obs, reward, terminated, truncated, info = self.vec_env.step(env_action)
+            except Exception:
+                # A Ctrl-C also reaches the env workers, which then fail the step: that is the interruption,
+                # not an env bug.
+                if should_stop():
+                    self.needs_reset = True
+                    raise RolloutInterrupted(f"stop requested at rollout step {t}") from None
+                raise
+            terminated = np.asarray(terminated, dtype=bool)
+            truncated = np.asarray(truncated, dtype=bool)
+            done = terminated | truncated
+            raw_reward = np.asarray(reward, dtype=np.float64)
+            success = np.asarray(info.get("is_success", np.zeros(self.num_envs, dtype=bool)), dtype=bool)
+
+            done_t = torch.from_numpy(done)
+            reward_t = self.reward_normalizer(torch.from_numpy(raw_reward).float(), done_t)
+            # Truncation at the episode cap is not failure: bootstrap with the value of the episode's last
+            # observation (kept in `final_obs`, since the env has already reset that row).
+            bootstrap_rows = np.nonzero(truncated & ~terminated)[0]
+            if bootstrap_rows.size:
+                final_obs = info["final_obs"]
+                final_batch = observation_to_batch(_select_rows(final_obs, bootstrap_rows), self.device)
+                check_finite_observation(final_batch, f"final observation at rollout step {t}")
+                with torch.no_grad():
+                    final_value = policy.get_value(policy.state_vector(final_batch)).cpu()
+                reward_t[torch.from_numpy(bootstrap_rows)] += self.gamma * final_value
+
+            buffer.add(x, a_base, out.residual, a_exe, out.log_prob, out.value, reward_t, done_t)
+
+            self._ep_return += raw_reward
+            self._ep_length += 1
+            self._ep_success |= success
+            for env in np.nonzero(done)[0]:
+                stats.returns.append(float(self._ep_return[env]))
+                stats.lengths.append(int(self._ep_length[env]))
+                stats.successes.append(bool(self._ep_success[env]))
+            self._ep_return[done] = 0
+            self._ep_length[done] = 0
+            self._ep_success[done] = False
+            if done.any():
+                policy.reset(env_ids=np.nonzero(done)[0].tolist())
+            self.obs = next_obs
+            if on_step is not None:
+                on_step(self.num_envs)
+
+        batch = observation_to_batch(self.obs, self.device)
+        check_finite_observation(batch, "end of rollout")
+        with torch.no_grad():
+            x_last = policy.state_vector(batch)
+            next_value = policy.get_value(x_last)
+        buffer.finish(x_last, next_value, self.gamma, self.gae_lambda)
+        return stats
+
+
+@torch.no_grad()
+def evaluate(
+    policy: Any,
+    vec_env: Any,
+    num_envs: int,
+    n_episodes: int,
+    seed: int,
+    device: torch.device | str,
+    max_steps: int,
+) -> EpisodeStats:
+    """Success rate of the deterministic residual (its mean) over episodes on seeds seed..seed+n-1.
+
+    Envs are run in rounds of `num_envs`; each counts its first episode only. An episode still running
+    after `max_steps` counts as a failure.
+    """
+    stats = EpisodeStats()
+    for round_index in range(math.ceil(n_episodes / num_envs)):
+        wanted = min(num_envs, n_episodes - round_index * num_envs)
+        obs, _ = vec_env.reset(seed=seed + round_index * num_envs)
+        policy.reset()
+        active = np.zeros(num_envs, dtype=bool)
+        active[:wanted] = True
+        ep_return = np.zeros(num_envs)
+        ep_success = np.zeros(num_envs, dtype=bool)
+        for step in range(max_steps):
+            batch = observation_to_batch(obs, device)
+            check_finite_observation(batch, f"evaluation step {step}")
+            *_, env_action = policy_step(policy, batch, deterministic=True)
+            obs, reward, terminated, truncated, info = vec_env.step(env_action)
+            done = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
+            ep_return[active] += np.asarray(reward, dtype=np.float64)[active]
+            success = np.asarray(info.get("is_success", np.zeros(num_envs, dtype=bool)), dtype=bool)
+            ep_success[active] |= success[active]
+            for env in np.nonzero(done & active)[0]:
+                stats.returns.append(float(ep_return[env]))
+                stats.lengths.append(step + 1)
+                stats.successes.append(bool(ep_success[env]))
+            active &= ~done
+            if done.any():
+                policy.reset(env_ids=np.nonzero(done)[0].tolist())
+            if not active.any():
+                break
+        for env in np.nonzero(active)[0]:
+            stats.returns.append(float(ep_return[env]))
+            stats.lengths.append(max_steps)
+            stats.successes.append(bool(ep_success[env]))
+    return stats

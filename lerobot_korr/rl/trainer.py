@@ -1,0 +1,737 @@
+"""The training loop of Algorithm 1: rollouts with the frozen base and the residual, GAE, then PPO with the
+Koopman loss on the same minibatches; evaluation, checkpoints, metrics, resume, Ctrl-C, Hub push."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from lerobot_korr.rl.buffer import RolloutBuffer
+from lerobot_korr.rl.checkpoint import (
+    BEST_DIR,
+    CHECKPOINTS_DIR,
+    PRETRAINED_DIR,
+    TRAINING_STATE_DIR,
+    CheckpointError,
+    atomic_write_dir,
+    check_writable,
+    last_checkpoint,
+    load_training_state,
+    prune_checkpoints,
+    rng_state,
+    save_training_state,
+    set_rng_state,
+    update_last_link,
+)
+from lerobot_korr.rl.config import (
+    TRAIN_CONFIG_NAME,
+    KORRTrainConfig,
+    env_episode_length,
+    replace_env,
+    shape_field_changes,
+)
+from lerobot_korr.rl.metrics import CURVE_PNG, MetricsWriter, WandBRun, plot_training_curve
+from lerobot_korr.rl.normalize import RewardNormalizer
+from lerobot_korr.rl.ppo import explained_variance, normalize_advantages, ppo_losses, warmup_cosine_factor
+from lerobot_korr.rl.rollout import (
+    EpisodeStats,
+    NonFiniteError,
+    RolloutCollector,
+    RolloutInterrupted,
+    evaluate,
+)
+
+logger = logging.getLogger(__name__)
+
+PolicyFactory = Callable[[KORRTrainConfig, Path | None], Any]
+EnvFactory = Callable[[Any, int, int], Any]
+
+
+class FeatureMismatchError(ValueError):
+    """The env's observation/action features differ from the base policy's."""
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Construction of the policy and the envs (replaceable, so the loop is testable with small stand-ins).
+
+
+def default_make_policy(cfg: KORRTrainConfig, pretrained_dir: Path | None) -> Any:
+    """A fresh `KORRPolicy` around the configured base, or the one saved in a checkpoint."""
+    from lerobot_korr.policy.modeling_korr import KORRPolicy
+
+    if pretrained_dir is not None:
+        return KORRPolicy.from_pretrained(pretrained_dir, config=cfg.policy)
+    return KORRPolicy(cfg.policy)
+
+
+def default_make_env(env_cfg: Any, num_envs: int, num_workers: int) -> Any:
+    from lerobot_korr.envs import make_vector_env
+
+    return make_vector_env(env_cfg, num_envs=num_envs, num_workers=num_workers)
+
+
+def save_policy_dir(policy: Any, directory: Path, cfg: KORRTrainConfig) -> None:
+    """Write a loadable policy dir: weights+config (`save_pretrained`), processors, and the train config."""
+    directory.mkdir(parents=True, exist_ok=True)
+    policy.save_pretrained(directory)
+    processors = getattr(policy, "make_processors", None)
+    if processors is None:
+        with contextlib.suppress(ImportError):
+            from lerobot_korr.policy.processor_korr import make_korr_pre_post_processors
+
+            if getattr(policy.config, "type", None) == "korr":
+
+                def processors() -> Any:
+                    return make_korr_pre_post_processors(policy.config)
+
+    if processors is not None:
+        for pipeline in processors():
+            pipeline.save_pretrained(directory)
+    cfg.save(directory / TRAIN_CONFIG_NAME)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Feature checks: refuse before rolling out.
+
+
+def _shape(feature: Any) -> tuple[int, ...]:
+    shape = feature["shape"] if isinstance(feature, dict) else feature.shape
+    return tuple(int(s) for s in shape)
+
+
+def base_features(policy: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(input, output) features of the base policy the residual refines."""
+    base_cfg = getattr(policy, "base_config", None) or getattr(getattr(policy, "base", None), "config", None)
+    for cfg in (base_cfg, getattr(policy, "config", None)):
+        if cfg is not None and getattr(cfg, "input_features", None) and getattr(cfg, "output_features", None):
+            return dict(cfg.input_features), dict(cfg.output_features)
+    raise ValueError("cannot find the base policy's input/output features on the policy")
+
+
+def check_features(env_features: dict[str, Any], policy: Any) -> None:
+    """Every base input (non-image) and the action must exist in the env with the same shape."""
+    inputs, outputs = base_features(policy)
+    problems = []
+    for key, feature in {**inputs, **outputs}.items():
+        if key not in env_features:
+            problems.append(
+                f"the base policy needs '{key}' {_shape(feature)}, which the env does not provide"
+            )
+        elif _shape(env_features[key]) != _shape(feature):
+            kind = "action" if key in outputs else "observation"
+            problems.append(
+                f"env {kind} feature '{key}' has shape {_shape(env_features[key])} but the base policy's has "
+                f"shape {_shape(feature)}"
+            )
+    if problems:
+        raise FeatureMismatchError("Env and base policy features differ: " + "; ".join(problems))
+
+
+def check_env_spaces(vec_env: Any, obs: dict[str, Any], policy: Any) -> None:
+    """The same check on what the built env actually returns (its spaces may not match its config)."""
+    from lerobot_korr.rl.rollout import observation_to_batch
+
+    batch = observation_to_batch(obs, "cpu")
+    actual: dict[str, Any] = {key: {"shape": tuple(v.shape[1:])} for key, v in batch.items()}
+    action_space = getattr(vec_env, "single_action_space", None)
+    if action_space is not None and getattr(action_space, "shape", None) is not None:
+        actual["action"] = {"shape": tuple(action_space.shape)}
+    check_features(actual, policy)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Optimizers.
+
+
+def _unique(params: Iterable[nn.Parameter], exclude: set[int] | None = None) -> list[nn.Parameter]:
+    seen = set(exclude or ())
+    out = []
+    for p in params:
+        if p.requires_grad and id(p) not in seen:
+            seen.add(id(p))
+            out.append(p)
+    return out
+
+
+def parameter_groups(policy: Any) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
+    """(actor + dynamics, critic) parameters, disjoint. The dynamics model trains with the actor: its
+    Koopman loss and (unless `detach_dynamics_from_rl`) the actor's RL gradients both reach it."""
+    actor = _unique([*policy.actor_parameters(), *policy.dynamics_parameters()])
+    critic = _unique(policy.critic_parameters(), exclude={id(p) for p in actor})
+    if not actor or not critic:
+        raise ValueError("the policy has no trainable actor or critic parameters")
+    return actor, critic
+
+
+@dataclass
+class Optimizers:
+    actor: torch.optim.Optimizer
+    critic: torch.optim.Optimizer
+    actor_params: list[nn.Parameter]
+    critic_params: list[nn.Parameter]
+
+
+def make_optimizers(policy: Any, cfg: KORRTrainConfig) -> Optimizers:
+    actor_params, critic_params = parameter_groups(policy)
+    ppo = cfg.ppo
+    return Optimizers(
+        actor=torch.optim.AdamW(actor_params, lr=ppo.lr_actor, weight_decay=ppo.weight_decay, eps=1e-5),
+        critic=torch.optim.AdamW(critic_params, lr=ppo.lr_critic, weight_decay=ppo.weight_decay, eps=1e-5),
+        actor_params=actor_params,
+        critic_params=critic_params,
+    )
+
+
+def set_learning_rates(opt: Optimizers, cfg: KORRTrainConfig, iteration: int) -> tuple[float, float]:
+    """Warm-up + cosine, a pure function of the iteration (so nothing extra to checkpoint)."""
+    ppo = cfg.ppo
+    lr_actor = ppo.lr_actor * warmup_cosine_factor(
+        iteration, ppo.warmup_iterations_actor, cfg.num_iterations, ppo.min_lr_ratio
+    )
+    lr_critic = ppo.lr_critic * warmup_cosine_factor(
+        iteration, ppo.warmup_iterations_critic, cfg.num_iterations, ppo.min_lr_ratio
+    )
+    for group in opt.actor.param_groups:
+        group["lr"] = lr_actor
+    for group in opt.critic.param_groups:
+        group["lr"] = lr_critic
+    return lr_actor, lr_critic
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The PPO update.
+
+
+def ppo_update(
+    policy: Any,
+    buffer: RolloutBuffer,
+    opt: Optimizers,
+    cfg: KORRTrainConfig,
+    generator: torch.Generator,
+    train_actor: bool = True,
+) -> dict[str, float]:
+    """`update_epochs` passes of minibatch PPO + dynamics loss over the buffer; early stop at `target_kl`."""
+    ppo = cfg.ppo
+    sums: dict[str, float] = {}
+    count = 0
+    epochs_done = 0
+    policy.train()
+    for epoch in range(ppo.update_epochs):
+        epoch_kl = []
+        for minibatch_index, mb in enumerate(buffer.minibatches(ppo.num_minibatches, generator)):
+            # Re-score the stored residual sample under the current actor, on the same (x, a_base).
+            out = policy.get_action_and_value(mb.x, mb.a_base, residual=mb.residual)
+
+            advantages = normalize_advantages(mb.advantages) if ppo.norm_adv else mb.advantages
+
+            # The Koopman (or MLP) prediction loss on the same minibatch, on within-episode transitions only.
+            # With weight 0 it is only logged, so no (zero) gradient reaches the dynamics through it.
+            with torch.set_grad_enabled(ppo.dynamics_coef > 0):
+                dynamics_loss = policy.dynamics_loss(mb.x, mb.a_exe, mb.x_next, mask=mb.dynamics_mask)
+
+            terms = ppo_losses(
+                out.log_prob,
+                mb.log_prob,
+                advantages,
+                out.value,
+                mb.returns,
+                out.entropy,
+                clip_coef=ppo.clip_coef,
+                vf_coef=ppo.vf_coef,
+                ent_coef=ppo.ent_coef,
+                old_value=mb.value,
+                clip_vloss=ppo.clip_vloss,
+                extra_loss=ppo.dynamics_coef * dynamics_loss if ppo.dynamics_coef > 0 else None,
+            )
+            if not torch.isfinite(terms.total):
+                parts = {
+                    "policy": terms.policy_loss.item(),
+                    "value": terms.value_loss.item(),
+                    "entropy": terms.entropy.item(),
+                    "dynamics": float(dynamics_loss.detach()),
+                }
+                raise NonFiniteError(
+                    f"non-finite loss in epoch {epoch}, minibatch {minibatch_index}: {parts}"
+                )
+
+            opt.actor.zero_grad(set_to_none=True)
+            opt.critic.zero_grad(set_to_none=True)
+            terms.total.backward()
+            # Clip each group on its own: the critic's large early value gradients must not shrink the
+            # actor's step.
+            actor_grad_norm = nn.utils.clip_grad_norm_(opt.actor_params, ppo.max_grad_norm)
+            critic_grad_norm = nn.utils.clip_grad_norm_(opt.critic_params, ppo.max_grad_norm)
+            if train_actor:
+                opt.actor.step()
+            opt.critic.step()
+
+            values = {
+                "loss/policy": terms.policy_loss.item(),
+                "loss/value": terms.value_loss.item(),
+                "loss/entropy": terms.entropy.item(),
+                "loss/dynamics": float(dynamics_loss.detach()),
+                "loss/total": terms.total.item(),
+                "ppo/approx_kl": terms.approx_kl.item(),
+                "ppo/clip_fraction": terms.clip_fraction.item(),
+                "grad_norm/actor": float(actor_grad_norm),
+                "grad_norm/critic": float(critic_grad_norm),
+            }
+            for k, v in values.items():
+                sums[k] = sums.get(k, 0.0) + v
+            count += 1
+            epoch_kl.append(terms.approx_kl.item())
+        epochs_done = epoch + 1
+        # Early stop once the policy has moved too far from the one that collected the data.
+        if ppo.target_kl is not None and sum(epoch_kl) / len(epoch_kl) > ppo.target_kl:
+            break
+    policy.eval()
+    stats = {k: v / max(count, 1) for k, v in sums.items()}
+    stats["ppo/epochs"] = epochs_done
+    stats["ppo/explained_variance"] = explained_variance(buffer.value.flatten(), buffer.returns.flatten())
+    return stats
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Ctrl-C.
+
+
+class StopFlag:
+    """Set by the first SIGINT/SIGTERM: the loop saves a checkpoint and exits. A second one aborts at once."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, Any] = {}
+
+    def __call__(self) -> bool:
+        return self.requested
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        logger.warning("Stop requested (%s): saving a checkpoint and exiting.", signal.Signals(signum).name)
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[StopFlag]:
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        try:
+            yield self
+        finally:
+            for sig, handler in self._previous.items():
+                signal.signal(sig, handler)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The loop.
+
+
+@dataclass
+class TrainResult:
+    iterations: int
+    env_steps: int
+    best_success: float
+    best_dir: Path | None
+    last_checkpoint: Path | None
+    interrupted: bool
+    rows: list[dict[str, Any]]
+
+
+def _seed_everything(seed: int) -> None:
+    import random
+
+    import numpy as np
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _stats_row(prefix: str, stats: EpisodeStats) -> dict[str, Any]:
+    return {
+        f"{prefix}/episodes": stats.count,
+        f"{prefix}/success_rate": stats.success_rate,
+        f"{prefix}/return": stats.mean_return,
+        f"{prefix}/episode_length": stats.mean_length,
+    }
+
+
+class Trainer:
+    """Holds the run's state; `run()` executes the iterations. Use `train(cfg)` for the whole thing."""
+
+    def __init__(
+        self,
+        cfg: KORRTrainConfig,
+        make_policy: PolicyFactory | None = None,
+        make_env: EnvFactory | None = None,
+        on_iteration_end: Callable[[Trainer, dict[str, Any]], None] | None = None,
+    ) -> None:
+        cfg.validate()
+        self.cfg = cfg
+        self.make_policy = make_policy or default_make_policy
+        self.make_env = make_env or default_make_env
+        self.on_iteration_end = on_iteration_end
+        self.output_dir = Path(cfg.output_dir)
+        self.checkpoints_dir = self.output_dir / CHECKPOINTS_DIR
+        self.stop = StopFlag()
+        self.iteration = 0
+        self.env_steps = 0
+        self.best_success = -math.inf
+        self.best_iteration: int | None = None
+        self._envs: list[Any] = []
+
+    # -- setup --------------------------------------------------------------------------------------------
+
+    def _resume_source(self) -> Path | None:
+        if not self.cfg.resume:
+            return None
+        ckpt = last_checkpoint(self.output_dir)
+        if ckpt is None:
+            raise CheckpointError(
+                f"--resume=true but {self.checkpoints_dir} has no checkpoint (no 'last' link) to resume from"
+            )
+        saved_cfg_path = ckpt / PRETRAINED_DIR / TRAIN_CONFIG_NAME
+        saved = KORRTrainConfig.load(saved_cfg_path)
+        changes = shape_field_changes(saved, self.cfg)
+        if changes:
+            raise ValueError(
+                f"Cannot resume from {ckpt}: shape-defining config fields changed: " + "; ".join(changes)
+            )
+        return ckpt
+
+    def setup(self) -> None:
+        cfg = self.cfg
+        check_writable(self.output_dir)
+        resume_ckpt = self._resume_source()
+        if cfg.torch_num_threads is not None:
+            torch.set_num_threads(cfg.torch_num_threads)
+        _seed_everything(cfg.seed)
+        self.device = torch.device(getattr(cfg.policy, "device", None) or "cpu")
+
+        self.policy = self.make_policy(cfg, resume_ckpt / PRETRAINED_DIR if resume_ckpt else None)
+        self.policy.eval()
+        # Refuse before any rollout (and before spawning env workers) when the features disagree.
+        from lerobot.envs.utils import env_to_policy_features
+
+        check_features(env_to_policy_features(cfg.env), self.policy)
+
+        self.opt = make_optimizers(self.policy, cfg)
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.reward_normalizer = RewardNormalizer(
+            cfg.num_envs, cfg.ppo.gamma, cfg.ppo.reward_clip, enabled=cfg.ppo.normalize_reward
+        )
+        if resume_ckpt is not None:
+            state, meta = load_training_state(resume_ckpt / TRAINING_STATE_DIR)
+            self.opt.actor.load_state_dict(state["actor_optimizer"])
+            self.opt.critic.load_state_dict(state["critic_optimizer"])
+            self.reward_normalizer.load_state_dict(state["reward_normalizer"])
+            set_rng_state(state["rng"], self.generator)
+            self.iteration = int(meta["iteration"])
+            self.env_steps = int(meta["env_steps"])
+            self.best_success = -math.inf if meta["best_success"] is None else float(meta["best_success"])
+            self.best_iteration = meta.get("best_iteration")
+            logger.info(
+                "Resuming from %s (iteration %d, %d env steps)", resume_ckpt, self.iteration, self.env_steps
+            )
+        cfg.save(self.output_dir / TRAIN_CONFIG_NAME)
+        self.metrics = MetricsWriter(
+            self.output_dir, resume_from_iteration=self.iteration if resume_ckpt else None
+        )
+        self.wandb = WandBRun(cfg) if cfg.wandb.enable and cfg.wandb.project else None
+
+        self.vec_env = self.make_env(cfg.env, cfg.num_envs, cfg.num_workers)
+        self._envs.append(self.vec_env)
+        self.buffer: RolloutBuffer | None = None
+        self.collector = RolloutCollector(
+            self.vec_env,
+            self.policy,
+            cfg.num_envs,
+            self.device,
+            cfg.ppo.gamma,
+            cfg.ppo.gae_lambda,
+            self.reward_normalizer,
+        )
+        obs = self.collector.reset(seed=cfg.seed)
+        check_env_spaces(self.vec_env, obs, self.policy)
+        self._eval_envs: dict[str, tuple[Any, int]] = {}
+
+    def close(self) -> None:
+        for env in self._envs:
+            with contextlib.suppress(Exception):
+                env.close()
+        self._envs.clear()
+
+    # -- evaluation ---------------------------------------------------------------------------------------
+
+    def _eval_env(self, disturbed: bool) -> tuple[Any, int]:
+        cfg = self.cfg
+        n = cfg.eval.num_envs or cfg.num_envs
+        key = "disturbed" if disturbed else "clean"
+        if key not in self._eval_envs:
+            if not disturbed and n == cfg.num_envs:
+                self._eval_envs[key] = (self.vec_env, n)
+            else:
+                env_cfg = replace_env(cfg.env, disturbance=disturbed)
+                env = self.make_env(env_cfg, n, min(cfg.num_workers, n))
+                self._envs.append(env)
+                self._eval_envs[key] = (env, n)
+        return self._eval_envs[key]
+
+    def _max_eval_steps(self) -> int:
+        episode_length = env_episode_length(self.cfg.env)
+        return int(episode_length) + 1 if episode_length else 10 * int(self.cfg.steps_per_iteration)
+
+    def run_evaluation(self) -> dict[str, Any]:
+        cfg = self.cfg
+        row: dict[str, Any] = {}
+        t0 = time.perf_counter()
+        for disturbed in (False, True) if cfg.eval.with_disturbance else (False,):
+            env, n = self._eval_env(disturbed)
+            stats = evaluate(
+                self.policy, env, n, cfg.eval.n_episodes, cfg.eval.seed, self.device, self._max_eval_steps()
+            )
+            if env is self.vec_env:
+                self.collector.needs_reset = True
+            prefix = "eval_disturbed" if disturbed else "eval"
+            row.update(_stats_row(prefix, stats))
+        row["eval/time_s"] = time.perf_counter() - t0
+        key = "eval_disturbed/success_rate" if cfg.eval.select_best_by == "disturbed" else "eval/success_rate"
+        if row[key] > self.best_success:
+            self.best_success, self.best_iteration = row[key], self.iteration
+            self._save_best(row)
+        row["eval/best_success_rate"] = self.best_success
+        return row
+
+    def _save_best(self, eval_row: dict[str, Any]) -> None:
+        info = {"iteration": self.iteration, "env_steps": self.env_steps, **eval_row}
+
+        def write(tmp: Path) -> None:
+            save_policy_dir(self.policy, tmp / PRETRAINED_DIR, self.cfg)
+            (tmp / "eval_info.json").write_text(json.dumps(info, indent=2))
+
+        atomic_write_dir(self.output_dir / BEST_DIR, write)
+
+    # -- checkpoints --------------------------------------------------------------------------------------
+
+    def _training_state(self, snapshot: dict[str, Any] | None) -> dict[str, Any]:
+        snapshot = snapshot or self._snapshot()
+        return {
+            "actor_optimizer": self.opt.actor.state_dict(),
+            "critic_optimizer": self.opt.critic.state_dict(),
+            "reward_normalizer": snapshot["reward_normalizer"],
+            "rng": snapshot["rng"],
+        }
+
+    def _snapshot(self) -> dict[str, Any]:
+        return {"rng": rng_state(self.generator), "reward_normalizer": self.reward_normalizer.state_dict()}
+
+    def save_checkpoint(self, snapshot: dict[str, Any] | None = None, tag: str = "") -> Path:
+        """Checkpoint the state after `self.iteration` completed iterations (atomically; `last` moves to it
+        unless `tag` marks a diagnostic checkpoint, e.g. after a non-finite loss)."""
+        name = f"{self.iteration:06d}{tag}"
+        state = self._training_state(snapshot)
+        best = None if self.best_success == -math.inf else self.best_success
+        meta = {
+            "iteration": self.iteration,
+            "env_steps": self.env_steps,
+            "best_success": best,
+            "best_iteration": self.best_iteration,
+        }
+
+        def write(tmp: Path) -> None:
+            save_policy_dir(self.policy, tmp / PRETRAINED_DIR, self.cfg)
+            save_training_state(tmp / TRAINING_STATE_DIR, state, meta)
+
+        path = atomic_write_dir(self.checkpoints_dir / name, write)
+        if not tag:
+            update_last_link(self.checkpoints_dir, name)
+            prune_checkpoints(self.checkpoints_dir, self.cfg.keep_last_n_checkpoints)
+        logger.info("Saved checkpoint %s", path)
+        return path
+
+    # -- the loop -----------------------------------------------------------------------------------------
+
+    def run(self) -> TrainResult:
+        cfg = self.cfg
+        interrupted = False
+        with self.stop.installed():
+            self.setup()
+            state_dim, action_dim = self._dims()
+            self.buffer = RolloutBuffer(cfg.steps_per_iteration, cfg.num_envs, state_dim, action_dim)
+            progress = tqdm(
+                total=cfg.num_iterations * cfg.batch_size,
+                initial=self.env_steps,
+                unit="step",
+                desc="korr ppo",
+                dynamic_ncols=True,
+            )
+            try:
+                if cfg.eval.freq and cfg.eval.at_start and self.iteration == 0 and not self.metrics.rows:
+                    row = {"iteration": 0, "env_steps": 0, "time_s": 0.0, **self.run_evaluation()}
+                    self._log(row)
+                t_start = time.perf_counter()
+                while self.iteration < cfg.num_iterations:
+                    snapshot = self._snapshot()
+                    try:
+                        row = self._iteration(progress)
+                    except RolloutInterrupted:
+                        # Nothing was updated yet in this iteration: save the state it started from.
+                        set_rng_state(snapshot["rng"], self.generator)
+                        self.reward_normalizer.load_state_dict(snapshot["reward_normalizer"])
+                        self.save_checkpoint(snapshot)
+                        interrupted = True
+                        break
+                    except NonFiniteError as e:
+                        path = self.save_checkpoint(tag="-nonfinite")
+                        raise NonFiniteError(
+                            f"Stopped at iteration {self.iteration + 1}: {e}. State saved to {path}; last "
+                            f"regular checkpoint is {last_checkpoint(self.output_dir)}."
+                        ) from e
+                    row["time_s"] = time.perf_counter() - t_start
+                    self._log(row)
+                    progress.set_postfix(
+                        sps=f"{row['sps']:.0f}",
+                        success=f"{row.get('train/success_rate', float('nan')):.2f}",
+                        eval=f"{row['eval/success_rate']:.2f}" if "eval/success_rate" in row else "-",
+                    )
+                    if self.on_iteration_end is not None:
+                        self.on_iteration_end(self, row)
+                    last = self.iteration == cfg.num_iterations
+                    if self.iteration % cfg.save_freq == 0 or last or self.stop.requested:
+                        self.save_checkpoint()
+                    if self.stop.requested:
+                        interrupted = True
+                        break
+            finally:
+                progress.close()
+                self.close()
+                if self.metrics.rows:
+                    with contextlib.suppress(Exception):
+                        plot_training_curve(
+                            self.metrics.rows, self.output_dir / CURVE_PNG, title=str(cfg.job_name)
+                        )
+                if self.wandb is not None:
+                    self.wandb.finish()
+
+        if not interrupted and getattr(cfg.policy, "push_to_hub", False):
+            self.push_best_to_hub()
+        best_dir = self.output_dir / BEST_DIR
+        return TrainResult(
+            iterations=self.iteration,
+            env_steps=self.env_steps,
+            best_success=self.best_success,
+            best_dir=best_dir if best_dir.exists() else None,
+            last_checkpoint=last_checkpoint(self.output_dir),
+            interrupted=interrupted,
+            rows=list(self.metrics.rows),
+        )
+
+    def _dims(self) -> tuple[int, int]:
+        # From the state mapping and the base's action feature, not from a base inference: that would draw
+        # diffusion noise from the RNG just restored on resume.
+        from lerobot_korr.rl.rollout import observation_to_batch
+
+        with torch.no_grad():
+            x = self.policy.state_vector(observation_to_batch(self.collector.obs, self.device))
+        action_dim = _shape(base_features(self.policy)[1]["action"])[-1]
+        return int(x.shape[-1]), int(action_dim)
+
+    def _iteration(self, progress: tqdm) -> dict[str, Any]:
+        cfg = self.cfg
+        assert self.buffer is not None
+        lr_actor, lr_critic = set_learning_rates(self.opt, cfg, self.iteration)
+
+        # Rollout: the frozen base proposes, the residual corrects, every env every step.
+        if cfg.reset_envs_each_iteration or self.collector.needs_reset:
+            self.collector.reset(seed=cfg.seed + self.iteration * cfg.num_envs)
+        t0 = time.perf_counter()
+        stats = self.collector.collect(self.buffer, should_stop=self.stop, on_step=progress.update)
+        rollout_s = time.perf_counter() - t0
+
+        # Update: PPO + dynamics loss on the same minibatches.
+        t1 = time.perf_counter()
+        train_actor = self.iteration >= cfg.ppo.critic_only_iterations
+        update = ppo_update(self.policy, self.buffer, self.opt, cfg, self.generator, train_actor=train_actor)
+        update_s = time.perf_counter() - t1
+
+        self.iteration += 1
+        self.env_steps += cfg.batch_size
+        row: dict[str, Any] = {
+            "iteration": self.iteration,
+            "env_steps": self.env_steps,
+            "rollout_s": rollout_s,
+            "update_s": update_s,
+            "rollout_sps": cfg.batch_size / rollout_s,
+            "sps": cfg.batch_size / (rollout_s + update_s),
+            "lr/actor": lr_actor if train_actor else 0.0,
+            "lr/critic": lr_critic,
+            **_stats_row("train", stats),
+            **update,
+        }
+        is_last = self.iteration == cfg.num_iterations
+        if cfg.eval.freq and (self.iteration % cfg.eval.freq == 0 or is_last):
+            row.update(self.run_evaluation())
+        return row
+
+    def _log(self, row: dict[str, Any]) -> None:
+        self.metrics.write(row)
+        if self.wandb is not None:
+            self.wandb.log(row, step=row["env_steps"])
+
+    # -- hub ----------------------------------------------------------------------------------------------
+
+    def push_best_to_hub(self) -> str:
+        """Upload the best refined policy (`best/pretrained_model`) to `policy.repo_id` with a model card of
+        its evaluation, as lerobot-train pushes its final model; `lerobot-eval --policy.path=<repo>` loads
+        it back (its base is rebuilt from the reference pinned in its config)."""
+        folder = self.output_dir / BEST_DIR / PRETRAINED_DIR
+        if not folder.exists():
+            raise CheckpointError(f"no best policy in {folder} to push (evaluation is off: eval.freq=0)")
+        info = json.loads((self.output_dir / BEST_DIR / "eval_info.json").read_text())
+        best = self.make_policy(self.cfg, folder)
+        success = {"refined (deterministic residual)": info["eval/success_rate"]}
+        if info.get("eval_disturbed/success_rate") is not None:
+            success["refined, with disturbances"] = info["eval_disturbed/success_rate"]
+        card = {
+            "env_type": self.cfg.env.type,
+            "task": getattr(self.cfg.env, "task", None),
+            "success_rates": success,
+            "n_episodes": self.cfg.eval.n_episodes,
+            "notes": f"Trained with lerobot-korr-train for {self.iteration} iterations ({self.env_steps} env "
+            f"steps); best evaluation at iteration {info['iteration']}.",
+        }
+        repo_id = self.cfg.policy.repo_id
+        best.push_to_hub(
+            repo_id,
+            private=self.cfg.policy.private,
+            commit_message=f"Upload refined korr policy (eval success {info['eval/success_rate']:.3f})",
+            card_kwargs=card,
+        )
+        logger.info("Model pushed to %s", repo_id)
+        return repo_id
+
+
+def train(
+    cfg: KORRTrainConfig,
+    make_policy: PolicyFactory | None = None,
+    make_env: EnvFactory | None = None,
+    on_iteration_end: Callable[[Trainer, dict[str, Any]], None] | None = None,
+) -> TrainResult:
+    """Run (or resume) a whole training run."""
+    return Trainer(cfg, make_policy, make_env, on_iteration_end).run()

@@ -1,0 +1,199 @@
+"""`lerobot-korr-train` on the real furniture env (one_leg): config files, a few iterations that write a
+checkpoint and push the best policy to a (local) Hub that `lerobot-eval` loads it back from, a Ctrl-C'd run
+resumed with --resume=true that matches the uninterrupted one, a refused shape change, refused features."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import draccus
+import pytest
+from rl_fixtures import make_tiny_base
+
+import lerobot_korr  # noqa: F401  (registers the furniture env and the korr policy)
+from lerobot_korr.rl.config import KORRTrainConfig
+
+REPO = Path(__file__).resolve().parents[1]
+REFINED_REPO = "korr-test/rl-refined"
+TIMING_KEYS = {"time_s", "rollout_s", "update_s", "rollout_sps", "sps", "eval/time_s"}
+
+
+@pytest.fixture(scope="module")
+def base_dir(tmp_path_factory) -> Path:
+    return make_tiny_base(tmp_path_factory.mktemp("cli_base") / "diffusion")
+
+
+def _command(base_dir: Path, output_dir: Path, *extra: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "lerobot_korr.scripts.train_ppo",
+        "--policy.type=korr",
+        f"--policy.base_policy_path={base_dir}",
+        "--policy.device=cpu",
+        "--policy.obs_lift_dim=16",
+        "--policy.lift_hidden_dims=[32]",
+        "--policy.actor_hidden_size=32",
+        "--policy.critic_hidden_size=32",
+        "--env.type=furniture",
+        "--env.task=one_leg",
+        "--env.randomness=low",
+        "--env.episode_length=12",
+        "--num_envs=2",
+        # In-process envs: worker start-up would dominate these short runs (the vector env's worker path is
+        # the env tests' and the benchmark's business).
+        "--num_workers=0",
+        "--steps_per_iteration=10",
+        "--ppo.update_epochs=2",
+        "--ppo.num_minibatches=2",
+        "--eval.n_episodes=2",
+        "--eval.freq=2",
+        "--seed=3",
+        f"--output_dir={output_dir}",
+        *extra,
+    ]
+
+
+def _env(work: Path | None = None, hub_url: str | None = None) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    if hub_url is not None:
+        env.update(
+            HF_ENDPOINT=hub_url,
+            HF_HUB_OFFLINE="0",
+            HF_TOKEN="hf_local_test_token",
+            HF_HUB_DISABLE_XET="1",
+            HF_HUB_CACHE=str(work / "hub_cache"),
+            HF_HOME=str(work / "hf_home"),
+        )
+    return env
+
+
+@pytest.fixture(scope="module")
+def hub():
+    from hub_server import HubServer
+
+    with HubServer() as server:
+        yield server
+
+
+def _rows(run: Path) -> list[dict]:
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(line).items() if k not in TIMING_KEYS} for line in lines if line]
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "configs" / "train").glob("*.yaml")), ids=lambda p: p.name)
+def test_config_files_parse(path):
+    cfg = draccus.parse(
+        KORRTrainConfig,
+        config_path=str(path),
+        args=["--policy.base_policy_path=some/base", "--policy.device=cpu"],
+    )
+    assert cfg.policy.type == "korr" and cfg.env.type == "furniture"
+    assert cfg.policy.dynamics in ("koopman", "none", "mlp")
+
+
+def test_train_push_ctrl_c_resume_and_refused_shape_change(tmp_path, base_dir, hub):
+    full = tmp_path / "full"
+    done = subprocess.run(
+        _command(
+            base_dir,
+            full,
+            "--num_iterations=5",
+            "--policy.push_to_hub=true",
+            f"--policy.repo_id={REFINED_REPO}",
+        ),
+        env=_env(tmp_path, hub.url),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    ckpt = full / "checkpoints" / "last"
+    assert os.readlink(ckpt) == "000005"
+    assert (ckpt / "pretrained_model" / "model.safetensors").is_file()
+    assert (full / "training_curve.png").is_file() and (full / "best" / "eval_info.json").is_file()
+    assert [r["iteration"] for r in _rows(full)] == [0, 1, 2, 3, 4, 5]
+
+    # The pushed best policy runs under stock `lerobot-eval --policy.path=<repo>`.
+    eval_dir = tmp_path / "eval"
+    evaluated = subprocess.run(
+        [
+            str(Path(sys.executable).parent / "lerobot-eval"),
+            f"--policy.path={REFINED_REPO}",
+            "--policy.device=cpu",
+            "--env.type=furniture",
+            "--env.task=one_leg",
+            "--env.episode_length=6",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            f"--output_dir={eval_dir}",
+        ],
+        env=_env(tmp_path, hub.url),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert evaluated.returncode == 0, evaluated.stderr[-3000:]
+    assert json.loads((eval_dir / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+
+    # Ctrl-C (SIGINT to the trainer) once the first checkpoint exists; the run must save and exit 130.
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        _command(base_dir, killed, "--num_iterations=5", "--save_freq=1"),
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 180
+    while not (killed / "checkpoints" / "000001").exists():
+        assert proc.poll() is None and time.time() < deadline, "no first checkpoint"
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "Traceback" not in stderr
+    stopped_at = int(os.readlink(killed / "checkpoints" / "last"))
+    assert 1 <= stopped_at < 5
+
+    resumed = subprocess.run(
+        _command(base_dir, killed, "--num_iterations=5", "--save_freq=1", "--resume=true"),
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert _rows(killed) == _rows(full)
+
+    # Continuing it with another dynamics model would not fit the saved weights: refused, naming the field.
+    changed = subprocess.run(
+        _command(base_dir, killed, "--num_iterations=6", "--resume=true", "--policy.dynamics=mlp"),
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert changed.returncode == 1
+    assert "policy.dynamics (checkpoint: 'koopman', now: 'mlp')" in changed.stderr
+    assert "Traceback" not in changed.stderr
+
+
+def test_env_and_base_feature_mismatch_is_refused_naming_both(tmp_path):
+    # A base trained on a 30-dim environment state cannot drive one_leg (42).
+    base = make_tiny_base(tmp_path / "base30", env_dim=30)
+    out = subprocess.run(
+        _command(base, tmp_path / "run", "--num_iterations=1"),
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert out.returncode == 1
+    assert "observation.environment_state" in out.stderr and "(42,)" in out.stderr and "(30,)" in out.stderr
+    assert not (tmp_path / "run" / "checkpoints").exists()
