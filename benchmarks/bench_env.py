@@ -8,6 +8,7 @@ Replays one expert episode's actions (one_leg, seed 0) so every variant does the
 - vector: `BatchedVectorEnv` with all cores as workers and several envs each, and gymnasium's
   AsyncVectorEnv with one env per process, for comparison.
 Targets on 2 cores: env <= 1.5x bare; batched vector >= 1.6x single env.
+Shared VMs are noisy, so the variants run interleaved for several rounds and the median is reported.
 """
 
 import argparse
@@ -75,22 +76,30 @@ def main() -> None:
     )
     parser.add_argument("--steps", type=int, default=250)
     parser.add_argument("--envs-per-worker", type=int, default=4)
+    parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
     cores = os.cpu_count() or 1
     actions, ctrls = record(args.steps)
-
-    bare = bench_bare(ctrls)
-    single = bench_env(actions)
     n_envs = cores * args.envs_per_worker
     cfg = FurnitureEnvConfig()
-    batched = bench_vector(make_vector_env(cfg, n_envs, num_workers=cores), actions)
-    per_process = bench_vector(
-        gym.vector.AsyncVectorEnv(
-            [lambda: gym.make(GYM_ID, **cfg.gym_kwargs)] * n_envs, context="forkserver"
-        ),
-        actions,
+    runs: dict[str, list[float]] = {"bare": [], "single": [], "batched": [], "per_process": []}
+    for _ in range(args.rounds):
+        runs["bare"].append(bench_bare(ctrls))
+        runs["single"].append(bench_env(actions))
+        runs["batched"].append(bench_vector(make_vector_env(cfg, n_envs, num_workers=cores), actions))
+        runs["per_process"].append(
+            bench_vector(
+                gym.vector.AsyncVectorEnv(
+                    [lambda: gym.make(GYM_ID, **cfg.gym_kwargs)] * n_envs, context="forkserver"
+                ),
+                actions,
+            )
+        )
+    bare, single, batched, per_process = (float(np.median(runs[k])) for k in runs)
+    print(
+        f"machine: {cores} cores; one_leg low, {args.steps} control steps of {N_SUBSTEPS} physics substeps, "
+        f"median of {args.rounds} interleaved rounds"
     )
-    print(f"machine: {cores} cores; one_leg low, {args.steps} control steps of {N_SUBSTEPS} physics substeps")
     print(f"bare mj_step (same sim time)        : {bare:8.1f} control steps/s")
     print(
         f"FurnitureEnv.step                   : {single:8.1f} steps/s   "

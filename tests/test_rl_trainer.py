@@ -114,11 +114,12 @@ def test_ctrl_c_saves_and_resumed_run_matches_uninterrupted(tmp_path, base_dir):
 
     # Ctrl-C in the middle of iteration 3's rollout (the start eval takes 20 steps, iterations 8 each).
     killed = train_config(tmp_path / "killed", base_dir, num_iterations=4, save_freq=10)
+    handler_before = signal.getsignal(signal.SIGINT)
     result = train(killed, make_env=_CtrlCAt(at_step=20 + 2 * 8 + 3))
     run = tmp_path / "killed" / "run"
     assert result.interrupted and result.iterations == 2
     assert last_checkpoint(run).name == "000002"
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    assert signal.getsignal(signal.SIGINT) is handler_before  # the caller's handler is restored
 
     resumed = train_config(tmp_path / "killed", base_dir, num_iterations=4, save_freq=10, resume=True)
     result = train(resumed, make_env=make_point_env)

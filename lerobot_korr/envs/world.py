@@ -49,7 +49,7 @@ def world_xml(pieces: PieceXML, render_width: int = 128, render_height: int = 12
           noslip_iterations="0">
     <flag multiccd="enable"/>
   </option>
-  <size memory="8M"/>
+  <size memory="2M"/>
   <visual>
     <global offwidth="{max(render_width, 640)}" offheight="{max(render_height, 480)}"/>
     <quality shadowsize="1024"/>
