@@ -37,6 +37,18 @@ def make_stats(
     }
 
 
+def save_checkpoint(policy, stats: dict, out_dir: Path) -> Path:
+    """Write a LeRobot checkpoint as lerobot-train does: weights, config and the saved processors."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, dataset_stats=stats)
+    out_dir = Path(out_dir)
+    policy.save_pretrained(out_dir)
+    preprocessor.save_pretrained(out_dir)
+    postprocessor.save_pretrained(out_dir)
+    return out_dir
+
+
 def make_diffusion_base(
     out_dir: Path,
     *,
@@ -55,7 +67,6 @@ def make_diffusion_base(
     from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-    from lerobot.policies.factory import make_pre_post_processors
 
     torch.manual_seed(seed)
     cfg = DiffusionConfig(
@@ -84,12 +95,7 @@ def make_diffusion_base(
     )
     policy = DiffusionPolicy(cfg)
     stats = stats if stats is not None else make_stats(state_dim, env_dim, action_dim)
-    preprocessor, postprocessor = make_pre_post_processors(cfg, dataset_stats=stats)
-    out_dir = Path(out_dir)
-    policy.save_pretrained(out_dir)
-    preprocessor.save_pretrained(out_dir)
-    postprocessor.save_pretrained(out_dir)
-    return out_dir
+    return save_checkpoint(policy, stats, out_dir)
 
 
 def make_act_base(out_dir: Path) -> Path:
@@ -97,7 +103,6 @@ def make_act_base(out_dir: Path) -> Path:
     from lerobot.configs import FeatureType, PolicyFeature
     from lerobot.policies.act.configuration_act import ACTConfig
     from lerobot.policies.act.modeling_act import ACTPolicy
-    from lerobot.policies.factory import make_pre_post_processors
 
     torch.manual_seed(0)
     cfg = ACTConfig(
@@ -118,17 +123,12 @@ def make_act_base(out_dir: Path) -> Path:
         push_to_hub=False,
     )
     policy = ACTPolicy(cfg)
-    preprocessor, postprocessor = make_pre_post_processors(cfg, dataset_stats=make_stats())
-    policy.save_pretrained(out_dir)
-    preprocessor.save_pretrained(out_dir)
-    postprocessor.save_pretrained(out_dir)
-    return Path(out_dir)
+    return save_checkpoint(policy, make_stats(), out_dir)
 
 
 def make_non_chunking_base(out_dir: Path) -> Path:
     """A valid LeRobot checkpoint of a policy type without action chunks (TD-MPC): `korr` must refuse it."""
     from lerobot.configs import FeatureType, PolicyFeature
-    from lerobot.policies.factory import make_pre_post_processors
     from lerobot.policies.tdmpc.configuration_tdmpc import TDMPCConfig
     from lerobot.policies.tdmpc.modeling_tdmpc import TDMPCPolicy
 
@@ -141,11 +141,7 @@ def make_non_chunking_base(out_dir: Path) -> Path:
         push_to_hub=False,
     )
     policy = TDMPCPolicy(cfg)
-    preprocessor, postprocessor = make_pre_post_processors(cfg, dataset_stats=make_stats())
-    policy.save_pretrained(out_dir)
-    preprocessor.save_pretrained(out_dir)
-    postprocessor.save_pretrained(out_dir)
-    return Path(out_dir)
+    return save_checkpoint(policy, make_stats(), out_dir)
 
 
 def random_observation(batch: int, seed: int = 0, scale: float = 1.0) -> dict[str, torch.Tensor]:
