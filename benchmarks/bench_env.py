@@ -1,19 +1,27 @@
 """Env throughput against bare physics, and vector envs against a single env, measured in one run.
 
-    python benchmarks/bench_env.py [--steps 300] [--envs-per-worker 4]
+    python benchmarks/bench_env.py [--steps 200] [--chunk 25] [--rounds 12] [--envs-per-worker 4]
 
 Replays one expert episode's actions (one_leg, seed 0) so every variant does the same physics:
 - bare: `mj_step` x 50 substeps per control step, with the recorded joint targets (no IK, no obs);
 - env: `FurnitureEnv.step` (IK + physics + thread + observation);
-- vector: `BatchedVectorEnv` with all cores as workers and several envs each, and gymnasium's
-  AsyncVectorEnv with one env per process, for comparison.
+- vector: `BatchedVectorEnv` on all cores (the calling process steps a share); for comparison the
+  same with a blocking handoff instead of a short poll, the same with the caller only waiting, and
+  gymnasium's AsyncVectorEnv with one env per process;
+- ceiling: one single env per core in its own process, synchronized once per chunk, not per step
+  (what the cores give with no handoff cost at all).
 Targets on 2 cores: env <= 1.5x bare; batched vector >= 1.6x single env.
-Shared VMs are noisy, so the variants run interleaved for several rounds and the median is reported.
+
+Shared VMs drift by tens of percent over seconds, so the variants take turns in short chunks (the
+same `--chunk` control steps of the episode each, all variants in lockstep) and each ratio is the
+median over rounds of the two rates measured back to back in that round.
 """
 
 import argparse
+import multiprocessing as mp
 import os
 import time
+from collections.abc import Callable
 
 import gymnasium as gym
 import mujoco
@@ -22,6 +30,7 @@ import numpy as np
 from lerobot_korr.envs import GYM_ID, FurnitureEnvConfig, make_vector_env
 from lerobot_korr.envs.experts import make_expert
 from lerobot_korr.envs.furniture_env import N_SUBSTEPS, FurnitureEnv
+from lerobot_korr.envs.vector import BatchedVectorEnv, FurnitureEnvFactory
 
 
 def record(steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -37,83 +46,199 @@ def record(steps: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(actions), np.array(ctrls)
 
 
-def bench_bare(ctrls: np.ndarray) -> float:
-    env = FurnitureEnv()
-    env.reset(seed=0)
-    model, data = env.world.model, env.world.data
-    start = time.perf_counter()
-    for ctrl in ctrls:
-        data.ctrl[:] = ctrl
-        mujoco.mj_step(model, data, nstep=N_SUBSTEPS)
-        env.furniture_task.after_step()
-    return len(ctrls) / (time.perf_counter() - start)
+class Bare:
+    """Physics only: the recorded joint targets fed to `mj_step`, plus the thread's bookkeeping."""
+
+    def __init__(self, ctrls: np.ndarray):
+        self.env, self.ctrls = FurnitureEnv(), ctrls
+
+    def reset(self) -> None:
+        self.env.reset(seed=0)
+
+    def run(self, start: int, n: int) -> float:
+        model, data = self.env.world.model, self.env.world.data
+        begin = time.perf_counter()
+        for ctrl in self.ctrls[start : start + n]:
+            data.ctrl[:] = ctrl
+            mujoco.mj_step(model, data, nstep=N_SUBSTEPS)
+            self.env.furniture_task.after_step()
+        return n / (time.perf_counter() - begin)
+
+    def close(self) -> None:
+        self.env.close()
 
 
-def bench_env(actions: np.ndarray) -> float:
-    env = FurnitureEnv()
-    env.reset(seed=0)
-    start = time.perf_counter()
-    for action in actions:
-        env.step(action)
-    return len(actions) / (time.perf_counter() - start)
+class Single:
+    def __init__(self, actions: np.ndarray):
+        self.env, self.actions = FurnitureEnv(), actions
+
+    def reset(self) -> None:
+        self.env.reset(seed=0)
+
+    def run(self, start: int, n: int) -> float:
+        begin = time.perf_counter()
+        for action in self.actions[start : start + n]:
+            self.env.step(action)
+        return n / (time.perf_counter() - begin)
+
+    def close(self) -> None:
+        self.env.close()
 
 
-def bench_vector(vec, actions: np.ndarray) -> float:
-    vec.reset(seed=[0] * vec.num_envs)
-    batch = np.repeat(actions[:, None], vec.num_envs, axis=1)
-    vec.step(batch[0])  # warm up the pipes
-    start = time.perf_counter()
-    for a in batch[1:]:
-        vec.step(a)
-    rate = (len(batch) - 1) * vec.num_envs / (time.perf_counter() - start)
-    vec.close()
-    return rate
+class Vector:
+    """Any gymnasium vector env, every env replaying the same actions."""
+
+    def __init__(self, vec: gym.vector.VectorEnv, actions: np.ndarray):
+        self.vec = vec
+        self.batch = np.repeat(actions[:, None], vec.num_envs, axis=1)
+
+    def reset(self) -> None:
+        self.vec.reset(seed=[0] * self.vec.num_envs)
+
+    def run(self, start: int, n: int) -> float:
+        begin = time.perf_counter()
+        for action in self.batch[start : start + n]:
+            self.vec.step(action)
+        return n * self.vec.num_envs / (time.perf_counter() - begin)
+
+    def close(self) -> None:
+        self.vec.close()
+
+
+def _free_runner(conn, actions: np.ndarray) -> None:
+    env = Single(actions)
+    while (msg := conn.recv()) is not None:
+        if msg == "reset":
+            env.reset()
+            conn.send(None)
+        else:
+            conn.send(env.run(*msg))
+    env.close()
+
+
+class FreeRunning:
+    """The ceiling: one single env per core, each running its whole chunk with no per-step handoff."""
+
+    def __init__(self, actions: np.ndarray, n_procs: int):
+        ctx = mp.get_context("forkserver")
+        self.conns, self.procs = [], []
+        for _ in range(n_procs):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_free_runner, args=(child, actions), daemon=True)
+            proc.start()
+            self.conns.append(parent)
+            self.procs.append(proc)
+
+    def _all(self, msg) -> None:
+        for conn in self.conns:
+            conn.send(msg)
+        for conn in self.conns:
+            conn.recv()
+
+    def reset(self) -> None:
+        self._all("reset")
+
+    def run(self, start: int, n: int) -> float:
+        begin = time.perf_counter()
+        self._all((start, n))
+        return n * len(self.conns) / (time.perf_counter() - begin)
+
+    def close(self) -> None:
+        for conn, proc in zip(self.conns, self.procs, strict=True):
+            conn.send(None)
+            proc.join(timeout=5)
+
+
+def measure(variants: dict[str, object], steps: int, chunk: int, rounds: int) -> dict[str, list[float]]:
+    rates: dict[str, list[float]] = {name: [] for name in variants}
+    start = steps  # forces a reset before the first round
+    for _ in range(rounds):
+        if start + chunk > steps:
+            for variant in variants.values():
+                variant.reset()
+            start = 0
+        for name, variant in variants.items():
+            rates[name].append(variant.run(start, chunk))
+        start += chunk
+    return rates
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--steps", type=int, default=250)
+    parser.add_argument("--steps", type=int, default=200, help="length of the recorded expert segment")
+    parser.add_argument("--chunk", type=int, default=25, help="control steps per variant per round")
+    parser.add_argument("--rounds", type=int, default=12)
     parser.add_argument("--envs-per-worker", type=int, default=4)
-    parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
+    if not 1 <= args.chunk <= args.steps:
+        parser.error("--chunk must be between 1 and --steps")
     cores = os.cpu_count() or 1
-    actions, ctrls = record(args.steps)
     n_envs = cores * args.envs_per_worker
     cfg = FurnitureEnvConfig()
-    runs: dict[str, list[float]] = {"bare": [], "single": [], "batched": [], "per_process": []}
-    for _ in range(args.rounds):
-        runs["bare"].append(bench_bare(ctrls))
-        runs["single"].append(bench_env(actions))
-        runs["batched"].append(bench_vector(make_vector_env(cfg, n_envs, num_workers=cores), actions))
-        runs["per_process"].append(
-            bench_vector(
-                gym.vector.AsyncVectorEnv(
-                    [lambda: gym.make(GYM_ID, **cfg.gym_kwargs)] * n_envs, context="forkserver"
-                ),
-                actions,
-            )
-        )
-    bare, single, batched, per_process = (float(np.median(runs[k])) for k in runs)
+    actions, ctrls = record(args.steps)
+
+    def gym_env() -> gym.Env:
+        return gym.make(GYM_ID, **cfg.gym_kwargs)
+
+    factories: list[Callable[[], gym.Env]] = [FurnitureEnvFactory(cfg.gym_kwargs) for _ in range(n_envs)]
+    variants = {
+        "bare": Bare(ctrls),
+        "single": Single(actions),
+        "batched": Vector(make_vector_env(cfg, n_envs, num_workers=cores), actions),
+        "batched_blocking": Vector(BatchedVectorEnv(factories, num_workers=cores, spin_s=0.0), actions),
+        "batched_idle_caller": Vector(
+            BatchedVectorEnv(factories, num_workers=cores, step_in_caller=False), actions
+        ),
+        "per_process": Vector(gym.vector.AsyncVectorEnv([gym_env] * n_envs, context="forkserver"), actions),
+        "free_running": FreeRunning(actions, cores),
+    }
+    for variant in variants.values():  # first steps pay for lazy allocations and pipe set-up
+        variant.reset()
+        variant.run(0, 2)
+    try:
+        rates = measure(variants, args.steps, args.chunk, args.rounds)
+    finally:
+        for variant in variants.values():
+            variant.close()
+
+    def rate(name: str) -> float:
+        return float(np.median(rates[name]))
+
+    def ratio(num: str, den: str) -> float:
+        return float(np.median(np.array(rates[num]) / np.array(rates[den])))
+
     print(
-        f"machine: {cores} cores; one_leg low, {args.steps} control steps of {N_SUBSTEPS} physics substeps, "
-        f"median of {args.rounds} interleaved rounds"
+        f"machine: {cores} cores; one_leg low, {args.rounds} rounds of {args.chunk} control steps "
+        f"({N_SUBSTEPS} physics substeps each) per variant; medians over rounds"
     )
-    print(f"bare mj_step (same sim time)        : {bare:8.1f} control steps/s")
+    print(f"bare mj_step (same sim time)            : {rate('bare'):7.1f} control steps/s")
     print(
-        f"FurnitureEnv.step                   : {single:8.1f} steps/s   "
-        f"cost {bare / single:.2f}x bare (target <= 1.5x)"
-    )
-    print(
-        f"BatchedVectorEnv {n_envs} envs / {cores} workers: {batched:8.1f} steps/s   "
-        f"{batched / single:.2f}x single "
-        "(target >= 1.6x)"
+        f"FurnitureEnv.step                       : {rate('single'):7.1f} steps/s  "
+        f"cost {ratio('bare', 'single'):.2f}x bare (target <= 1.5x)"
     )
     print(
-        f"AsyncVectorEnv {n_envs} envs / {n_envs} procs : {per_process:8.1f} steps/s   "
-        f"{per_process / single:.2f}x single"
+        f"BatchedVectorEnv {n_envs} envs, {cores} procs        : {rate('batched'):7.1f} steps/s  "
+        f"{ratio('batched', 'single'):.2f}x single (target >= 1.6x)"
     )
+    print(
+        f"  same, blocking handoff (spin_s=0)     : {rate('batched_blocking'):7.1f} steps/s  "
+        f"{ratio('batched_blocking', 'single'):.2f}x single"
+    )
+    print(
+        f"  same, {cores} workers + idle caller      : {rate('batched_idle_caller'):7.1f} steps/s  "
+        f"{ratio('batched_idle_caller', 'single'):.2f}x single"
+    )
+    print(
+        f"AsyncVectorEnv {n_envs} envs, {n_envs} procs          : {rate('per_process'):7.1f} steps/s  "
+        f"{ratio('per_process', 'single'):.2f}x single"
+    )
+    print(
+        f"ceiling: {cores} single envs, unsynchronized   : {rate('free_running'):7.1f} steps/s  "
+        f"{ratio('free_running', 'single'):.2f}x single"
+    )
+    print(f"BatchedVectorEnv reaches {ratio('batched', 'free_running'):.0%} of the ceiling")
 
 
 if __name__ == "__main__":

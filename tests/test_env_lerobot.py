@@ -14,7 +14,8 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env, make_env_config
 from lerobot.envs.utils import preprocess_observation
 
-from lerobot_korr.envs import GYM_ID, FurnitureEnvConfig, make_vector_env
+from lerobot_korr.envs import GYM_ID, BatchedVectorEnv, FurnitureEnvConfig, make_vector_env
+from lerobot_korr.envs.vector import FurnitureEnvFactory
 from lerobot_korr.scripts.collect_demos import CollectConfig, collect
 
 REPO = Path(__file__).resolve().parents[1]
@@ -76,54 +77,100 @@ def test_lerobot_make_env_builds_a_working_vector_env():
     assert GYM_ID in gym.registry
 
 
+def _reach_actions(obs: dict, rng: np.random.Generator) -> np.ndarray:
+    n = len(obs["agent_pos"])
+    return np.concatenate(
+        [obs["agent_pos"][:, :3] + rng.normal(0, 0.01, (n, 3)), obs["agent_pos"][:, 3:9], np.ones((n, 1))],
+        axis=1,
+    ).astype(np.float32)
+
+
 def test_batched_vector_env_matches_single_envs_and_autoresets():
     cfg = FurnitureEnvConfig(task="reach", episode_length=6)
     local = make_vector_env(cfg, num_envs=3, num_workers=0)
-    workers = make_vector_env(cfg, num_envs=3, num_workers=2)
+    # The caller steps envs 0-1 and one subprocess env 2; then two subprocesses and an idle caller.
+    shared = make_vector_env(cfg, num_envs=3, num_workers=2)
+    remote = BatchedVectorEnv([FurnitureEnvFactory(cfg.gym_kwargs)] * 3, num_workers=2, step_in_caller=False)
+    assert (len(shared._procs), len(remote._procs)) == (1, 2)
     reference = gym.make(GYM_ID, **cfg.gym_kwargs)
     try:
         obs_l, _ = local.reset(seed=10)
-        obs_w, _ = workers.reset(seed=10)
-        obs_r, _ = reference.reset(seed=11)
-        np.testing.assert_array_equal(obs_l["environment_state"], obs_w["environment_state"])
-        np.testing.assert_array_equal(obs_w["environment_state"][1], obs_r["environment_state"])
+        for vec in (shared, remote):
+            obs, _ = vec.reset(seed=10)
+            np.testing.assert_array_equal(obs_l["environment_state"], obs["environment_state"])
+        obs_r, _ = reference.reset(seed=12)
+        np.testing.assert_array_equal(obs_l["environment_state"][2], obs_r["environment_state"])
         rng = np.random.default_rng(0)
         for step in range(1, 8):
-            action = np.concatenate(
-                [
-                    obs_w["agent_pos"][:, :3] + rng.normal(0, 0.01, (3, 3)),
-                    obs_w["agent_pos"][:, 3:9],
-                    np.ones((3, 1)),
-                ],
-                axis=1,
-            ).astype(np.float32)
+            action = _reach_actions(obs_l, rng)
             obs_l, r_l, te_l, tr_l, info_l = local.step(action)
-            obs_w, r_w, te_w, tr_w, info_w = workers.step(action)
-            ref_obs, *_ = reference.step(action[1])
-            for key in obs_l:
-                np.testing.assert_array_equal(obs_l[key], obs_w[key])
+            for vec in (shared, remote):
+                obs, r, te, tr, info = vec.step(action)
+                for key in obs_l:
+                    np.testing.assert_array_equal(obs_l[key], obs[key])
+                np.testing.assert_array_equal(
+                    info["final_obs"]["agent_pos"], info_l["final_obs"]["agent_pos"]
+                )
+                assert (r == r_l).all() and (tr == tr_l).all() and (te == te_l).all()
+            ref_obs, *_ = reference.step(action[2])
             if step < 6:
-                np.testing.assert_array_equal(obs_w["agent_pos"][1], ref_obs["agent_pos"])
+                np.testing.assert_array_equal(obs_l["agent_pos"][2], ref_obs["agent_pos"])
             if step == 6:
                 # Same-step autoreset: the finished episode's last observation is kept in final_obs.
-                assert tr_w.all() and info_w["_final_obs"].all()
-                np.testing.assert_array_equal(info_w["final_obs"]["agent_pos"][1], ref_obs["agent_pos"])
-                assert not np.array_equal(obs_w["agent_pos"][1], ref_obs["agent_pos"])
-        assert workers.call("task") == ("reach", "reach", "reach")
+                assert tr_l.all() and info_l["_final_obs"].all()
+                np.testing.assert_array_equal(info_l["final_obs"]["agent_pos"][2], ref_obs["agent_pos"])
+                assert not np.array_equal(obs_l["agent_pos"][2], ref_obs["agent_pos"])
+        assert shared.call("task") == remote.call("task") == ("reach", "reach", "reach")
     finally:
-        local.close()
-        workers.close()
-        reference.close()
+        for env in (local, shared, remote, reference):
+            env.close()
+
+
+def test_non_finite_actions_are_refused_before_any_env_moves():
+    cfg = FurnitureEnvConfig(task="reach")
+    vec = make_vector_env(cfg, num_envs=3, num_workers=2)
+    fresh = make_vector_env(cfg, num_envs=3, num_workers=0)
+    try:
+        obs, _ = vec.reset(seed=3)
+        fresh.reset(seed=3)
+        action = _reach_actions(obs, np.random.default_rng(1))
+        bad = action.copy()
+        bad[2, 0] = np.nan
+        with pytest.raises(ValueError, match=r"NaN or infinite values for envs \[2\]"):
+            vec.step(bad)
+        # Nothing moved: the next good step matches an env that never saw the bad batch.
+        after, *_ = vec.step(action)
+        expected, *_ = fresh.step(action)
+        np.testing.assert_array_equal(after["agent_pos"], expected["agent_pos"])
+    finally:
+        vec.close()
+        fresh.close()
 
 
 def test_worker_errors_surface_with_their_cause():
-    vec = make_vector_env(FurnitureEnvConfig(), num_envs=2, num_workers=1)
-    obs, _ = vec.reset(seed=0)
-    action = np.concatenate([obs["agent_pos"][:, :9], -np.ones((2, 1))], axis=1)
-    action[1, 0] = np.nan
-    with pytest.raises(RuntimeError, match="NaN or infinite"):
-        vec.step(action)
-    vec.close()
+    cfg = FurnitureEnvConfig(task="reach")
+    vec = BatchedVectorEnv([FurnitureEnvFactory(cfg.gym_kwargs)] * 2, num_workers=1, step_in_caller=False)
+    try:
+        vec.reset(seed=0)
+        with pytest.raises(RuntimeError, match="worker failed(.|\n)*no_such_attribute"):
+            vec.call("no_such_attribute")
+    finally:
+        vec.close()
+
+
+def test_an_error_in_the_callers_share_keeps_the_workers_in_step():
+    cfg = FurnitureEnvConfig(task="reach")
+    vec = make_vector_env(cfg, num_envs=2, num_workers=2)
+    try:
+        obs, _ = vec.reset(seed=0)
+        with pytest.raises(AttributeError, match="no_such_attribute"):
+            vec.call("no_such_attribute")
+        # The worker's reply to the failed call was consumed, so the next answers are the right ones.
+        assert vec.call("task") == ("reach", "reach")
+        obs, *_ = vec.step(_reach_actions(obs, np.random.default_rng(0)))
+        assert obs["agent_pos"].shape == (2, 16)
+    finally:
+        vec.close()
 
 
 def test_expert_dataset_round_trip(tmp_path):

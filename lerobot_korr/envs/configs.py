@@ -34,7 +34,8 @@ class FurnitureEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     observation_width: int = 128
     observation_height: int = 128
-    # Worker processes for `create_envs(use_async_envs=True)`; several envs share a worker.
+    # Processes that step the envs of `create_envs(use_async_envs=True)`, the calling process included
+    # (it steps a share while the others step theirs); several envs share each. 0 or 1: all in the caller.
     num_workers: int = 2
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}

@@ -2,7 +2,9 @@
 
 gymnasium's AsyncVectorEnv puts one env in each process and pays a pipe round trip (~1 ms here) per
 env per step; with a 2-4 ms physics step that overhead is large. Here each worker steps a slice of
-the envs in turn and answers with one message, so a step costs one round trip per worker.
+the envs in turn and answers with one message, so a step costs one round trip per worker. The calling
+process steps a slice of its own while the workers step theirs: it would otherwise sit idle waiting
+for them, and on a 2-core machine that idle core is half the machine.
 
 Semantics follow gymnasium's SAME_STEP autoreset (what LeRobot uses): where an episode ends, the
 returned observation already belongs to the next episode, `info["final_obs"]` holds the finished
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import signal
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -24,6 +27,14 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 EnvFactory = Callable[[], gym.Env]
+
+
+def _recv(conn, spin_s: float):
+    """`conn.recv()`, polling for up to `spin_s` first: waking a blocked process costs ~0.5 ms on a VM."""
+    deadline = time.perf_counter() + spin_s
+    while not conn.poll(0) and time.perf_counter() < deadline:
+        pass
+    return conn.recv()
 
 
 def _stack(obs_list: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -79,7 +90,7 @@ def _dispatch(envs: _EnvSlice, cmd: str, payload: Any) -> Any:
     raise ValueError(f"unknown command {cmd!r}")
 
 
-def _worker(conn, factories: Sequence[EnvFactory]) -> None:
+def _worker(conn, factories: Sequence[EnvFactory], spin_s: float) -> None:
     # Ctrl-C reaches the whole process group; the parent decides how to stop (a trainer saves first).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
@@ -90,7 +101,7 @@ def _worker(conn, factories: Sequence[EnvFactory]) -> None:
         return
     conn.send(("ok", None))
     while True:
-        cmd, payload = conn.recv()
+        cmd, payload = _recv(conn, spin_s)
         if cmd == "close":
             envs.close()
             conn.send(("ok", None))
@@ -103,17 +114,37 @@ def _worker(conn, factories: Sequence[EnvFactory]) -> None:
 
 
 class BatchedVectorEnv(VectorEnv):
-    """`num_envs` envs spread over `num_workers` processes (0 workers: all in this process)."""
+    """`num_envs` envs spread over `num_workers` processes that step them in parallel.
+
+    With `step_in_caller` (the default) the calling process is one of those `num_workers` and
+    `num_workers - 1` subprocesses are started; without it, `num_workers` subprocesses step every env
+    and the caller only waits. 0 or 1 worker with `step_in_caller` steps everything in this process.
+
+    Each handoff polls the pipe for up to `spin_s` seconds before blocking: a blocked process here
+    takes 0.3-0.7 ms to wake (measured on a 2-core VM), a few percent of a step, and with one process
+    per core the polled core has nothing else to do. Use 0 on an oversubscribed machine.
+    """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, env_fns: Sequence[EnvFactory], num_workers: int = 2, context: str = "forkserver"):
+    def __init__(
+        self,
+        env_fns: Sequence[EnvFactory],
+        num_workers: int = 2,
+        context: str = "forkserver",
+        step_in_caller: bool = True,
+        spin_s: float = 0.002,
+    ):
         if len(env_fns) < 1:
             raise ValueError("BatchedVectorEnv needs at least one env factory")
         if num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
         self.num_envs = len(env_fns)
         self.num_workers = min(num_workers, self.num_envs)
+        self.step_in_caller = step_in_caller or self.num_workers == 0
+        if spin_s < 0:
+            raise ValueError(f"spin_s must be >= 0, got {spin_s}")
+        self.spin_s = spin_s
         probe = env_fns[0]()
         self.single_observation_space = probe.observation_space
         self.single_action_space = probe.action_space
@@ -124,22 +155,25 @@ class BatchedVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.closed = False
 
-        if self.num_workers == 0:
-            self._local = _EnvSlice(env_fns)
-            self._slices = [slice(0, self.num_envs)]
-            return
-        self._local = None
-        bounds = np.linspace(0, self.num_envs, self.num_workers + 1).round().astype(int)
+        n_slices = max(self.num_workers, 1)
+        bounds = np.linspace(0, self.num_envs, n_slices + 1).round().astype(int)
         self._slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        # The caller's slice comes first, so env i is the same env whichever process steps it.
+        remote_slices = self._slices[1:] if self.step_in_caller else self._slices
         ctx = mp.get_context(context)
         self._conns, self._procs = [], []
-        for sl in self._slices:
+        for sl in remote_slices:
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, list(env_fns[sl])), daemon=True)
+            proc = ctx.Process(target=_worker, args=(child, list(env_fns[sl]), spin_s), daemon=True)
             proc.start()
             child.close()
             self._conns.append(parent)
             self._procs.append(proc)
+        try:
+            self._local = _EnvSlice(env_fns[self._slices[0]]) if self.step_in_caller else None
+        except BaseException:
+            self.close(terminate=True)
+            raise
         for conn in self._conns:
             self._receive(conn)
 
@@ -151,11 +185,26 @@ class BatchedVectorEnv(VectorEnv):
         return result
 
     def _broadcast(self, cmd: str, payloads: Sequence[Any]) -> list[Any]:
-        if self._local is not None:
-            return [_dispatch(self._local, cmd, payloads[0])]
-        for conn, payload in zip(self._conns, payloads, strict=True):
+        """Run `cmd` on every slice (payload i for slice i); the caller steps its own slice meanwhile."""
+        remote = payloads[1:] if self._local is not None else payloads
+        for conn, payload in zip(self._conns, remote, strict=True):
             conn.send((cmd, payload))
-        return [self._receive(conn) for conn in self._conns]
+        results, local_error = [], None
+        if self._local is not None:
+            try:
+                results.append(_dispatch(self._local, cmd, payloads[0]))
+            except BaseException as error:  # noqa: BLE001 - re-raised once the workers have answered
+                local_error = error
+        # Every worker answers before anything is raised (Ctrl-C included), so the pipes stay in step.
+        replies = [_recv(conn, self.spin_s) for conn in self._conns]
+        if local_error is not None:
+            raise local_error
+        for status, result in replies:
+            if status == "error":
+                self.close(terminate=True)
+                raise RuntimeError(f"A furniture env worker failed:\n{result}")
+            results.append(result)
+        return results
 
     def reset(self, *, seed: int | Sequence[int | None] | None = None, options: dict | None = None):
         if seed is None or isinstance(seed, int | np.integer):
@@ -170,8 +219,12 @@ class BatchedVectorEnv(VectorEnv):
 
     def step(self, actions: np.ndarray):
         actions = np.asarray(actions, dtype=np.float32)
-        if actions.shape[0] != self.num_envs:
-            raise ValueError(f"expected actions for {self.num_envs} envs, got shape {actions.shape}")
+        if actions.ndim != 2 or actions.shape[0] != self.num_envs:
+            raise ValueError(f"expected actions of shape ({self.num_envs}, action_dim), got {actions.shape}")
+        bad = np.flatnonzero(~np.isfinite(actions).all(axis=1))
+        if bad.size:
+            # Checked before any env moves, so a bad batch leaves every episode where it was.
+            raise ValueError(f"action contains NaN or infinite values for envs {bad.tolist()}")
         results = self._broadcast("step", [actions[sl] for sl in self._slices])
         obs = {k: np.concatenate([r[0][k] for r in results]) for k in results[0][0]}
         rewards = np.concatenate([r[1] for r in results])
@@ -203,9 +256,8 @@ class BatchedVectorEnv(VectorEnv):
         if getattr(self, "closed", True):
             return
         self.closed = True
-        if self._local is not None:
+        if getattr(self, "_local", None) is not None:
             self._local.close()
-            return
         for conn, proc in zip(self._conns, self._procs, strict=True):
             if not terminate and proc.is_alive():
                 try:
@@ -219,7 +271,7 @@ class BatchedVectorEnv(VectorEnv):
             conn.close()
 
 
-class _Factory:
+class FurnitureEnvFactory:
     """A picklable env constructor (worker processes are started fresh, so lambdas would not travel)."""
 
     def __init__(self, kwargs: dict[str, Any]):
@@ -232,10 +284,13 @@ class _Factory:
 
 
 def make_vector_env(env_cfg, num_envs: int, num_workers: int | None = None) -> BatchedVectorEnv:
-    """`num_envs` furniture envs from a `FurnitureEnvConfig`; `num_workers` defaults to all cores."""
+    """`num_envs` furniture envs from a `FurnitureEnvConfig` over `num_workers` processes (the caller
+    included); `num_workers` defaults to all cores."""
     import os
 
     if num_envs < 1:
         raise ValueError(f"num_envs must be at least 1, got {num_envs}")
     workers = (os.cpu_count() or 1) if num_workers is None else num_workers
-    return BatchedVectorEnv([_Factory(env_cfg.gym_kwargs) for _ in range(num_envs)], num_workers=workers)
+    return BatchedVectorEnv(
+        [FurnitureEnvFactory(env_cfg.gym_kwargs) for _ in range(num_envs)], num_workers=workers
+    )

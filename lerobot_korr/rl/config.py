@@ -169,8 +169,9 @@ class KORRTrainConfig:
     # Seeds torch/numpy/random and the training env resets (iteration i resets env k with
     # `seed + i * num_envs + k`).
     seed: int = 1000
-    # Parallel training envs and the worker processes they are spread over (several envs per worker;
-    # 0 steps them in the trainer process).
+    # Parallel training envs and the processes that step them, the trainer's own included (it steps a
+    # share while the others step theirs; several envs each). 2 fits a 2-core machine; 0 or 1 steps
+    # every env in the trainer process.
     num_envs: int = 16
     num_workers: int = 2
     # Env steps per env per iteration; `None` uses the env's `episode_length` (one full episode, as ResiP).
