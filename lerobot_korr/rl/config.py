@@ -186,8 +186,8 @@ class KORRTrainConfig:
     # Keep only the N most recent periodic checkpoints (0 keeps all). The best one is kept separately.
     keep_last_n_checkpoints: int = 3
     # Threads for torch in the trainer process (`None` leaves torch's default, one per core). The env
-    # workers are separate processes busy on the other cores: with small batched MLP/UNet inference, more
-    # trainer threads mostly spin against them (measured ~8x slower with 2 threads on a loaded 2-core box).
+    # workers are processes busy on the other cores: with small batched MLP/UNet inference, more trainer
+    # threads mostly spin against them (measured ~8x slower with 2 threads on a loaded 2-core box).
     torch_num_threads: int | None = 1
 
     def validate(self) -> None:
