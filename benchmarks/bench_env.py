@@ -6,8 +6,7 @@ Replays one expert episode's actions (one_leg, seed 0) so every variant does the
 - bare: `mj_step` x 50 substeps per control step, with the recorded joint targets (no IK, no obs);
 - env: `FurnitureEnv.step` (IK + physics + thread + observation);
 - vector: `BatchedVectorEnv` on all cores (the calling process steps a share); for comparison the
-  same with a blocking handoff instead of a short poll, the same with the caller only waiting, and
-  gymnasium's AsyncVectorEnv with one env per process;
+  same with the caller only waiting, and gymnasium's AsyncVectorEnv with one env per process;
 - ceiling: one single env per core in its own process, synchronized once per chunk, not per step
   (what the cores give with no handoff cost at all).
 Targets on 2 cores: env <= 1.5x bare; batched vector >= 1.6x single env.
@@ -187,7 +186,6 @@ def main() -> None:
         "bare": Bare(ctrls),
         "single": Single(actions),
         "batched": Vector(make_vector_env(cfg, n_envs, num_workers=cores), actions),
-        "batched_blocking": Vector(BatchedVectorEnv(factories, num_workers=cores, spin_s=0.0), actions),
         "batched_idle_caller": Vector(
             BatchedVectorEnv(factories, num_workers=cores, step_in_caller=False), actions
         ),
@@ -213,31 +211,33 @@ def main() -> None:
         f"machine: {cores} cores; one_leg low, {args.rounds} rounds of {args.chunk} control steps "
         f"({N_SUBSTEPS} physics substeps each) per variant; medians over rounds"
     )
-    print(f"bare mj_step (same sim time)            : {rate('bare'):7.1f} control steps/s")
-    print(
-        f"FurnitureEnv.step                       : {rate('single'):7.1f} steps/s  "
-        f"cost {ratio('bare', 'single'):.2f}x bare (target <= 1.5x)"
-    )
-    print(
-        f"BatchedVectorEnv {n_envs} envs, {cores} procs        : {rate('batched'):7.1f} steps/s  "
-        f"{ratio('batched', 'single'):.2f}x single (target >= 1.6x)"
-    )
-    print(
-        f"  same, blocking handoff (spin_s=0)     : {rate('batched_blocking'):7.1f} steps/s  "
-        f"{ratio('batched_blocking', 'single'):.2f}x single"
-    )
-    print(
-        f"  same, {cores} workers + idle caller      : {rate('batched_idle_caller'):7.1f} steps/s  "
-        f"{ratio('batched_idle_caller', 'single'):.2f}x single"
-    )
-    print(
-        f"AsyncVectorEnv {n_envs} envs, {n_envs} procs          : {rate('per_process'):7.1f} steps/s  "
-        f"{ratio('per_process', 'single'):.2f}x single"
-    )
-    print(
-        f"ceiling: {cores} single envs, unsynchronized   : {rate('free_running'):7.1f} steps/s  "
-        f"{ratio('free_running', 'single'):.2f}x single"
-    )
+    rows = [
+        ("bare mj_step (same sim time)", "bare", "control steps/s"),
+        ("FurnitureEnv.step", "single", f"cost {ratio('bare', 'single'):.2f}x bare (target <= 1.5x)"),
+        (
+            f"BatchedVectorEnv {n_envs} envs, {cores} procs",
+            "batched",
+            f"{ratio('batched', 'single'):.2f}x single (target >= 1.6x)",
+        ),
+        (
+            f"  same, {cores} workers + idle caller",
+            "batched_idle_caller",
+            f"{ratio('batched_idle_caller', 'single'):.2f}x single",
+        ),
+        (
+            f"AsyncVectorEnv {n_envs} envs, {n_envs} procs",
+            "per_process",
+            f"{ratio('per_process', 'single'):.2f}x single",
+        ),
+        (
+            f"ceiling: {cores} single envs, unsynchronized",
+            "free_running",
+            f"{ratio('free_running', 'single'):.2f}x single",
+        ),
+    ]
+    for label, name, note in rows:
+        unit = "" if name == "bare" else "steps/s  "
+        print(f"{label:<42}: {rate(name):7.1f} {unit}{note}")
     print(f"BatchedVectorEnv reaches {ratio('batched', 'free_running'):.0%} of the ceiling")
 
 

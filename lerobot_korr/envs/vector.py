@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import signal
-import time
 import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -27,14 +26,6 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 EnvFactory = Callable[[], gym.Env]
-
-
-def _recv(conn, spin_s: float):
-    """`conn.recv()`, polling for up to `spin_s` first: waking a blocked process costs ~0.5 ms on a VM."""
-    deadline = time.perf_counter() + spin_s
-    while not conn.poll(0) and time.perf_counter() < deadline:
-        pass
-    return conn.recv()
 
 
 def _stack(obs_list: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -90,7 +81,7 @@ def _dispatch(envs: _EnvSlice, cmd: str, payload: Any) -> Any:
     raise ValueError(f"unknown command {cmd!r}")
 
 
-def _worker(conn, factories: Sequence[EnvFactory], spin_s: float) -> None:
+def _worker(conn, factories: Sequence[EnvFactory]) -> None:
     # Ctrl-C reaches the whole process group; the parent decides how to stop (a trainer saves first).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
@@ -101,7 +92,7 @@ def _worker(conn, factories: Sequence[EnvFactory], spin_s: float) -> None:
         return
     conn.send(("ok", None))
     while True:
-        cmd, payload = _recv(conn, spin_s)
+        cmd, payload = conn.recv()
         if cmd == "close":
             envs.close()
             conn.send(("ok", None))
@@ -119,10 +110,6 @@ class BatchedVectorEnv(VectorEnv):
     With `step_in_caller` (the default) the calling process is one of those `num_workers` and
     `num_workers - 1` subprocesses are started; without it, `num_workers` subprocesses step every env
     and the caller only waits. 0 or 1 worker with `step_in_caller` steps everything in this process.
-
-    Each handoff polls the pipe for up to `spin_s` seconds before blocking: a blocked process here
-    takes 0.3-0.7 ms to wake (measured on a 2-core VM), a few percent of a step, and with one process
-    per core the polled core has nothing else to do. Use 0 on an oversubscribed machine.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
@@ -133,7 +120,6 @@ class BatchedVectorEnv(VectorEnv):
         num_workers: int = 2,
         context: str = "forkserver",
         step_in_caller: bool = True,
-        spin_s: float = 0.002,
     ):
         if len(env_fns) < 1:
             raise ValueError("BatchedVectorEnv needs at least one env factory")
@@ -142,9 +128,6 @@ class BatchedVectorEnv(VectorEnv):
         self.num_envs = len(env_fns)
         self.num_workers = min(num_workers, self.num_envs)
         self.step_in_caller = step_in_caller or self.num_workers == 0
-        if spin_s < 0:
-            raise ValueError(f"spin_s must be >= 0, got {spin_s}")
-        self.spin_s = spin_s
         probe = env_fns[0]()
         self.single_observation_space = probe.observation_space
         self.single_action_space = probe.action_space
@@ -164,7 +147,7 @@ class BatchedVectorEnv(VectorEnv):
         self._conns, self._procs = [], []
         for sl in remote_slices:
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, list(env_fns[sl]), spin_s), daemon=True)
+            proc = ctx.Process(target=_worker, args=(child, list(env_fns[sl])), daemon=True)
             proc.start()
             child.close()
             self._conns.append(parent)
@@ -196,7 +179,7 @@ class BatchedVectorEnv(VectorEnv):
             except BaseException as error:  # noqa: BLE001 - re-raised once the workers have answered
                 local_error = error
         # Every worker answers before anything is raised (Ctrl-C included), so the pipes stay in step.
-        replies = [_recv(conn, self.spin_s) for conn in self._conns]
+        replies = [conn.recv() for conn in self._conns]
         if local_error is not None:
             raise local_error
         for status, result in replies:
