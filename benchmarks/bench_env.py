@@ -1,6 +1,6 @@
 """Env throughput against bare physics, and vector envs against a single env, measured in one run.
 
-    python benchmarks/bench_env.py [--steps 200] [--chunk 25] [--rounds 12] [--envs-per-worker 4]
+    python benchmarks/bench_env.py [--steps 200] [--chunk 10] [--rounds 60] [--envs-per-worker 4]
 
 Replays one expert episode's actions (one_leg, seed 0) so every variant does the same physics:
 - bare: `mj_step` x 50 substeps per control step, with the recorded joint targets (no IK, no obs);
@@ -167,8 +167,8 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--steps", type=int, default=200, help="length of the recorded expert segment")
-    parser.add_argument("--chunk", type=int, default=25, help="control steps per variant per round")
-    parser.add_argument("--rounds", type=int, default=12)
+    parser.add_argument("--chunk", type=int, default=10, help="control steps per variant per round")
+    parser.add_argument("--rounds", type=int, default=60)
     parser.add_argument("--envs-per-worker", type=int, default=4)
     args = parser.parse_args()
     if not 1 <= args.chunk <= args.steps:
@@ -238,6 +238,8 @@ def main() -> None:
     for label, name, note in rows:
         unit = "" if name == "bare" else "steps/s  "
         print(f"{label:<42}: {rate(name):7.1f} {unit}{note}")
+    spread = np.percentile(np.array(rates["batched"]) / np.array(rates["single"]), [25, 75])
+    print(f"BatchedVectorEnv / single, middle half of the rounds: {spread[0]:.2f}-{spread[1]:.2f}x")
     print(f"BatchedVectorEnv reaches {ratio('batched', 'free_running'):.0%} of the ceiling")
 
 
