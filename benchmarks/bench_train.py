@@ -1,8 +1,10 @@
 """Throughput of `lerobot-korr-train`'s loop, in one run with one vector env:
 
-1. env-only steps/s: the furniture vector env stepped with a hold-pose action, no policy;
-2. rollout steps/s: the same env driven by the frozen base (batched chunk inference) plus the residual,
-   exactly as training collects (`RolloutCollector`, truncation bootstrap and buffer writes included);
+1. rollout steps/s: the furniture vector env driven by the frozen base (batched chunk inference) plus
+   the residual, exactly as training collects (`RolloutCollector`, truncation bootstrap and buffer
+   writes included);
+2. env-only steps/s: the same vector env, reset with the same seed, replaying the actions the rollout
+   executed, with no policy: the same physics, so the difference is the policy and the collector;
 3. PPO update seconds per iteration (PPO + Koopman loss over that rollout buffer);
 4. whole-loop training throughput = transitions / (rollout + update) seconds, against env-only.
 
@@ -36,6 +38,20 @@ BASES = {
     "small": dict(down_dims=(64, 128), horizon=16, num_inference_steps=8),
     "paper": dict(down_dims=(256, 512, 1024), horizon=32, num_inference_steps=16),
 }
+
+
+class RecordingEnv:
+    """Passes everything to the vector env and keeps the actions it was stepped with."""
+
+    def __init__(self, vec):
+        self.vec, self.actions = vec, []
+
+    def __getattr__(self, name):
+        return getattr(self.vec, name)
+
+    def step(self, actions):
+        self.actions.append(np.array(actions, copy=True))
+        return self.vec.step(actions)
 
 
 def hold_action(obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -85,16 +101,12 @@ def main() -> None:
         vec = make_vector_env(env_cfg, num_envs=args.num_envs, num_workers=args.num_workers)
         try:
             n = args.num_envs
-            # 1. env only (a short warm-up first: the first steps pay for lazy initialization).
+            # A short warm-up first: the first steps pay for lazy initialization.
             obs, _ = vec.reset(seed=0)
             for _ in range(5):
                 obs, *_ = vec.step(hold_action(obs))
-            t0 = time.perf_counter()
-            for _ in range(args.steps):
-                obs, *_ = vec.step(hold_action(obs))
-            env_sps = n * args.steps / (time.perf_counter() - t0)
 
-            # 2. rollout with base + residual, as the trainer collects.
+            # 1. rollout with base + residual, as the trainer collects.
             cfg = KORRTrainConfig(
                 env=env_cfg,
                 policy=policy.config,
@@ -107,8 +119,9 @@ def main() -> None:
                 steps_per_iteration=args.steps,
                 output_dir=Path(tmp) / "run",
             )
+            recording = RecordingEnv(vec)
             collector = RolloutCollector(
-                vec,
+                recording,
                 policy,
                 n,
                 "cpu",
@@ -122,6 +135,13 @@ def main() -> None:
             collector.collect(buffer)
             rollout_s = time.perf_counter() - t0
             rollout_sps = n * args.steps / rollout_s
+
+            # 2. env only: the same episodes' physics (same reset seed, same actions), no policy.
+            vec.reset(seed=1)
+            t0 = time.perf_counter()
+            for actions in recording.actions:
+                vec.step(actions)
+            env_sps = n * args.steps / (time.perf_counter() - t0)
 
             # 3. the PPO update over that buffer.
             opt = make_optimizers(policy, cfg)
@@ -146,8 +166,11 @@ def main() -> None:
         "whole_loop_fraction_of_env_only": loop_sps / env_sps,
         "target_met": loop_sps >= 0.5 * env_sps,
     }
-    print(f"env-only:            {env_sps:8.1f} env steps/s  ({n} envs, {args.num_workers} workers)")
     print(f"rollout (base+res.): {rollout_sps:8.1f} env steps/s  ({result['base']})")
+    print(
+        f"env-only:            {env_sps:8.1f} env steps/s  (same actions replayed; {n} envs, "
+        f"{args.num_workers} processes)"
+    )
     print(
         f"PPO update:          {update_s:8.2f} s/iteration  ({n * args.steps} transitions, "
         f"{stats['ppo/epochs']} epochs x {args.num_minibatches} minibatches)"
