@@ -73,7 +73,7 @@ def main() -> None:
     parser.add_argument("--base-size", choices=sorted(BASES), default="small")
     parser.add_argument("--update-epochs", type=int, default=10)
     parser.add_argument("--num-minibatches", type=int, default=4)
-    parser.add_argument("--torch-threads", type=int, default=1)
+    parser.add_argument("--torch-threads", type=int, default=None, help="default: torch's (one per core)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
@@ -87,7 +87,8 @@ def main() -> None:
     from lerobot_korr.rl.rollout import RolloutCollector
     from lerobot_korr.rl.trainer import make_optimizers, ppo_update
 
-    torch.set_num_threads(args.torch_threads)
+    if args.torch_threads is not None:
+        torch.set_num_threads(args.torch_threads)
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
         base_path = args.base_path

@@ -185,10 +185,11 @@ class KORRTrainConfig:
     save_freq: int = 10
     # Keep only the N most recent periodic checkpoints (0 keeps all). The best one is kept separately.
     keep_last_n_checkpoints: int = 3
-    # Threads for torch in the trainer process (`None` leaves torch's default, one per core). The env
-    # workers are processes busy on the other cores: with small batched MLP/UNet inference, more trainer
-    # threads mostly spin against them (measured ~8x slower with 2 threads on a loaded 2-core box).
-    torch_num_threads: int | None = 1
+    # Threads for torch in the trainer process (`None` leaves torch's default, one per core). Rollouts
+    # are synchronous, so the env workers sit idle while the policy runs and inference can use every
+    # core: on 2 cores, 2 threads ran the paper-sized diffusion base's loop 1.7x faster than 1 and the
+    # PPO update 1.5x faster (`benchmarks/bench_train.py`). Use 1 on a machine shared with other work.
+    torch_num_threads: int | None = None
 
     def validate(self) -> None:
         """Fill derived defaults and check cross-field constraints (called by the trainer, like LeRobot's)."""
