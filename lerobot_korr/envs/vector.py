@@ -158,10 +158,11 @@ class BatchedVectorEnv(VectorEnv):
             self.close(terminate=True)
             raise
         for conn in self._conns:
-            self._receive(conn)
+            self._unwrap(conn.recv())
 
-    def _receive(self, conn):
-        status, result = conn.recv()
+    def _unwrap(self, reply: tuple[str, Any]) -> Any:
+        """A worker's result, or its failure raised here with the worker's traceback."""
+        status, result = reply
         if status == "error":
             self.close(terminate=True)
             raise RuntimeError(f"A furniture env worker failed:\n{result}")
@@ -182,12 +183,7 @@ class BatchedVectorEnv(VectorEnv):
         replies = [conn.recv() for conn in self._conns]
         if local_error is not None:
             raise local_error
-        for status, result in replies:
-            if status == "error":
-                self.close(terminate=True)
-                raise RuntimeError(f"A furniture env worker failed:\n{result}")
-            results.append(result)
-        return results
+        return results + [self._unwrap(reply) for reply in replies]
 
     def reset(self, *, seed: int | Sequence[int | None] | None = None, options: dict | None = None):
         if seed is None or isinstance(seed, int | np.integer):

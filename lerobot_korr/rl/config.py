@@ -187,8 +187,8 @@ class KORRTrainConfig:
     keep_last_n_checkpoints: int = 3
     # Threads for torch in the trainer process (`None` leaves torch's default, one per core). Rollouts
     # are synchronous, so the env workers sit idle while the policy runs and inference can use every
-    # core: on 2 cores, 2 threads ran the paper-sized diffusion base's loop 1.7x faster than 1 and the
-    # PPO update 1.5x faster (`benchmarks/bench_train.py`). Use 1 on a machine shared with other work.
+    # core: on 2 cores, 2 threads ran the paper-sized diffusion base's whole loop 1.5x faster than 1 and
+    # its PPO update 1.8x faster (`results/bench_train_2core.txt`). Use 1 on a machine shared with others.
     torch_num_threads: int | None = None
 
     def validate(self) -> None:
