@@ -10,10 +10,17 @@
 
 Target: whole-loop throughput >= 50% of env-only throughput.
 
+With `--processes 1 2` it instead runs the loop (rollout + PPO update, as the trainer does them) over 1
+and then 2 trainer processes (gloo on 127.0.0.1, as torchrun starts them), `--num-envs` split between
+them and the cores too (`--num-workers` env processes in all), and prints for each: whole-loop env
+steps/s, its rate per core, the update's all-reduce time as a share of the update and the per-step
+synchronization (the stop poll) as a share of the rollout.
+
     python benchmarks/bench_train.py                              # a small diffusion base, one_leg low
     python benchmarks/bench_train.py --base-size paper            # the paper's U-Net (256, 512, 1024)
     python benchmarks/bench_train.py --base-path outputs/dp/pretrained_model --num-envs 16 --steps 200
     python benchmarks/bench_train.py --json results/bench_train.json
+    python benchmarks/bench_train.py --processes 1 2 --iterations 3
 
 Without --base-path a randomly initialized diffusion base is built in a temp dir (weights don't change the
 cost). "small": down_dims (64, 128), horizon 16, 8 inference steps; "paper": down_dims (256, 512, 1024),
@@ -24,6 +31,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import socket
+import subprocess
 import sys
 import tempfile
 import time
@@ -60,6 +70,166 @@ def hold_action(obs: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate([agent[:, :9], np.zeros((agent.shape[0], 1))], axis=1).astype(np.float32)
 
 
+def run_rank(args: argparse.Namespace) -> None:
+    """One trainer process of the --processes measurement (its rank is in the environment)."""
+    from lerobot_korr.envs import FurnitureEnvConfig, make_vector_env
+    from lerobot_korr.policy.configuration_korr import KORRConfig
+    from lerobot_korr.policy.modeling_korr import KORRPolicy
+    from lerobot_korr.rl.buffer import RolloutBuffer
+    from lerobot_korr.rl.config import KORRTrainConfig, PPOConfig
+    from lerobot_korr.rl.distributed import Distributed
+    from lerobot_korr.rl.normalize import RewardNormalizer
+    from lerobot_korr.rl.rollout import RolloutCollector
+    from lerobot_korr.rl.trainer import make_optimizers, ppo_update
+
+    if args.torch_threads is not None:
+        torch.set_num_threads(args.torch_threads)
+    dist = Distributed.from_environment(args.device, timeout_s=600)
+    first, n = dist.env_slice(args.num_envs)
+    torch.manual_seed(0)
+    env_cfg = FurnitureEnvConfig(task=args.task, randomness=args.randomness)
+    policy = KORRPolicy(KORRConfig(device=args.device, base_policy_path=str(args.base_path)))
+    policy.eval()
+    cfg = KORRTrainConfig(
+        env=env_cfg,
+        policy=policy.config,
+        ppo=PPOConfig(update_epochs=args.update_epochs, num_minibatches=args.num_minibatches, target_kl=None),
+        num_envs=args.num_envs,
+        steps_per_iteration=args.steps,
+    )
+    opt = make_optimizers(policy, cfg)
+    dist.broadcast_parameters([*opt.actor_params, *opt.critic_params])
+    generator = torch.Generator().manual_seed(0)
+    dist.seed_rank(0)
+    vec = make_vector_env(env_cfg, num_envs=n, num_workers=max(1, args.num_workers // dist.world_size))
+    rows = []
+    try:
+        collector = RolloutCollector(
+            vec,
+            policy,
+            n,
+            dist.device,
+            cfg.ppo.gamma,
+            cfg.ppo.gae_lambda,
+            RewardNormalizer(n, 0.999, 10.0, False),
+        )
+
+        def poll() -> bool:
+            return dist.anyone(False, "rollout step")
+
+        def iteration(num_steps: int) -> dict[str, float]:
+            collector.reset(seed=1 + len(rows) * args.num_envs + first)
+            buffer = RolloutBuffer(
+                num_steps,
+                n,
+                policy.state_dim,
+                policy.action_dim,
+                device=dist.device,
+                env_offset=first,
+                total_envs=args.num_envs,
+            )
+            dist.anyone(False, "line up")  # every rank starts the clock together
+            control0 = dist.comm.control_seconds
+            t0 = time.perf_counter()
+            collector.collect(buffer, should_stop=poll)
+            t1 = time.perf_counter()
+            control_s = dist.comm.control_seconds - control0
+            comm0, calls0 = dist.comm.seconds, dist.comm.calls
+            ppo_update(policy, buffer, opt, cfg, generator, dist=dist)
+            t2 = time.perf_counter()
+            return {
+                "rollout_s": t1 - t0,
+                "update_s": t2 - t1,
+                "allreduce_s": dist.comm.seconds - comm0,
+                "allreduce_calls": dist.comm.calls - calls0,
+                "rollout_sync_s": control_s,
+            }
+
+        iteration(4)  # warm-up: lazy initialization, first inference, first optimizer step
+        for _ in range(args.iterations):
+            rows.append(iteration(args.steps))
+    finally:
+        vec.close()
+    if dist.is_main:
+        floats = sum(p.numel() for p in [*opt.actor_params, *opt.critic_params])
+        Path(args.worker_out).write_text(json.dumps({"rows": rows, "gradient_floats": floats}))
+    dist.close()
+
+
+def measure_processes(args: argparse.Namespace) -> None:
+    """The --processes measurement: for each count, start that many ranks and collect rank 0's timings."""
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        base_path = args.base_path
+        if base_path is None:
+            from policy_fixtures import make_diffusion_base
+
+            base_path = make_diffusion_base(Path(tmp) / "base", n_action_steps=8, **BASES[args.base_size])
+        for processes in args.processes:
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", 0))
+                port = s.getsockname()[1]
+            out = Path(tmp) / f"p{processes}.json"
+            command = [sys.executable, __file__, *sys.argv[1:], "--base-path", str(base_path)]
+            command += ["--worker-out", str(out)]
+            procs = []
+            for rank in range(processes):
+                env = {**os.environ, "RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(processes)}
+                env.update(LOCAL_WORLD_SIZE=str(processes), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+                procs.append(subprocess.Popen(command, env=env))
+            if any(p.wait() != 0 for p in procs):
+                raise SystemExit(f"a rank of the {processes}-process run failed")
+            measured = json.loads(out.read_text())
+            rows = measured["rows"]
+            total = {k: sum(r[k] for r in rows) for k in rows[0]}
+            steps = args.num_envs * args.steps * len(rows)
+            loop_sps = steps / (total["rollout_s"] + total["update_s"])
+            results.append(
+                {
+                    "processes": processes,
+                    "envs_per_process": args.num_envs // processes,
+                    "env_workers_per_process": max(1, args.num_workers // processes),
+                    "iterations": len(rows),
+                    "whole_loop_sps": loop_sps,
+                    "rollout_sps": steps / total["rollout_s"],
+                    "update_s_per_iteration": total["update_s"] / len(rows),
+                    "allreduce_share_of_update": total["allreduce_s"] / total["update_s"],
+                    "allreduce_calls_per_update": total["allreduce_calls"] / len(rows),
+                    "gradient_floats": measured["gradient_floats"],
+                    "rollout_sync_share_of_rollout": total["rollout_sync_s"] / total["rollout_s"],
+                }
+            )
+    cores = os.cpu_count() or 1
+    base = str(args.base_path) if args.base_path else f"random diffusion ({args.base_size})"
+    print(
+        f"{args.task} {args.randomness}, {args.num_envs} envs in all, {args.steps} steps each per iteration, "
+        f"{args.update_epochs} epochs x {args.num_minibatches} minibatches, base: {base}, {cores} cores"
+    )
+    print("processes  envs/proc  loop env steps/s  per core  update s/it  all-reduce/update  sync/rollout")
+    for r in results:
+        print(
+            f"{r['processes']:>9}  {r['envs_per_process']:>9}  {r['whole_loop_sps']:>16.1f}  "
+            f"{r['whole_loop_sps'] / cores:>8.1f}  {r['update_s_per_iteration']:>11.2f}  "
+            f"{100 * r['allreduce_share_of_update']:>16.1f}%  "
+            f"{100 * r['rollout_sync_share_of_rollout']:>11.1f}%"
+        )
+    many = [r for r in results if r["processes"] > 1]
+    if many:
+        r = many[-1]
+        print(
+            f"all-reduces per update: {r['allreduce_calls_per_update']:.0f} (2 per minibatch + 1), the "
+            f"gradient one of {r['gradient_floats']} floats ({4 * r['gradient_floats'] / 1e6:.2f} MB)"
+        )
+    if len(results) > 1:
+        print(
+            f"{results[-1]['processes']} processes / {results[0]['processes']}: "
+            f"{results[-1]['whole_loop_sps'] / results[0]['whole_loop_sps']:.2f}x the env steps/s"
+        )
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"cores": cores, "base": base, "runs": results}, indent=2))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -74,10 +244,27 @@ def main() -> None:
     parser.add_argument("--update-epochs", type=int, default=10)
     parser.add_argument("--num-minibatches", type=int, default=4)
     parser.add_argument("--torch-threads", type=int, default=None, help="default: torch's (one per core)")
+    parser.add_argument(
+        "--device", default="cpu", help="where the policy and the buffer live (cuda: the GPU path)"
+    )
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument(
+        "--processes",
+        type=int,
+        nargs="+",
+        default=None,
+        help="measure the loop over these trainer process counts",
+    )
+    parser.add_argument("--iterations", type=int, default=2, help="timed iterations per process count")
+    parser.add_argument("--worker-out", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
 
     import lerobot_korr  # noqa: F401
+
+    if args.worker_out is not None:
+        return run_rank(args)
+    if args.processes is not None:
+        return measure_processes(args)
     from lerobot_korr.envs import FurnitureEnvConfig, make_vector_env
     from lerobot_korr.policy.configuration_korr import KORRConfig
     from lerobot_korr.policy.modeling_korr import KORRPolicy
@@ -97,7 +284,7 @@ def main() -> None:
 
             base_path = make_diffusion_base(Path(tmp) / "base", n_action_steps=8, **BASES[args.base_size])
         env_cfg = FurnitureEnvConfig(task=args.task, randomness=args.randomness)
-        policy = KORRPolicy(KORRConfig(device="cpu", base_policy_path=str(base_path)))
+        policy = KORRPolicy(KORRConfig(device=args.device, base_policy_path=str(base_path)))
         policy.eval()
         vec = make_vector_env(env_cfg, num_envs=args.num_envs, num_workers=args.num_workers)
         try:
@@ -125,13 +312,13 @@ def main() -> None:
                 recording,
                 policy,
                 n,
-                "cpu",
+                args.device,
                 cfg.ppo.gamma,
                 cfg.ppo.gae_lambda,
                 RewardNormalizer(n, 0.999, 10.0, False),
             )
             collector.reset(seed=1)
-            buffer = RolloutBuffer(args.steps, n, policy.state_dim, policy.action_dim)
+            buffer = RolloutBuffer(args.steps, n, policy.state_dim, policy.action_dim, device=args.device)
             t0 = time.perf_counter()
             collector.collect(buffer)
             rollout_s = time.perf_counter() - t0

@@ -8,10 +8,12 @@ residual (Koopman dynamics, the paper's defaults except the residual scale) must
 success rate on the fixed evaluation seeds well above the broken base's within ~3 minutes of PPO on 2 CPU
 cores (measured: 3% -> 50% after 20 iterations, i.e. back to the unbroken base's ~50%). With 16 envs per
 iteration instead of 32 the same budget reached only ~20-30%: the sparse-reward gradient needs the batch.
+The same run over two trainer processes (16 envs each, launched with torchrun) must learn as well.
 """
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -25,15 +27,11 @@ ITERATIONS = 40
 MIN_GAIN = 0.25  # absolute success-rate gain of the best evaluation over the broken base
 
 
-@pytest.mark.slow
-def test_residual_corrects_a_broken_base(tmp_path):
-    from lerobot_korr.envs.configs import FurnitureEnvConfig
-    from lerobot_korr.policy.configuration_korr import KORRConfig
-    from lerobot_korr.rl.config import KORRTrainConfig, PPOConfig, RLEvalConfig
-    from lerobot_korr.rl.trainer import train
-
-    torch.set_num_threads(1)
-    dataset = tmp_path / "reach_demos"
+@pytest.fixture(scope="module")
+def broken_base(tmp_path_factory) -> Path:
+    """The reach base fitted to 100 expert demonstrations, then broken by the action offset."""
+    tmp = tmp_path_factory.mktemp("learning")
+    dataset = tmp / "reach_demos"
     collected = subprocess.run(
         [
             str(Path(sys.executable).parent / "lerobot-korr-collect"),
@@ -50,10 +48,17 @@ def test_residual_corrects_a_broken_base(tmp_path):
         timeout=300,
     )
     assert collected.returncode == 0, collected.stderr[-3000:]
-    base = train_act_base(dataset, "local/reach_low", tmp_path / "act_base", steps=3000)
-    broken = shift_base_actions(base, tmp_path / "broken_base", OFFSET)
+    torch.set_num_threads(1)
+    base = train_act_base(dataset, "local/reach_low", tmp / "act_base", steps=3000)
+    return shift_base_actions(base, tmp / "broken_base", OFFSET)
 
-    cfg = KORRTrainConfig(
+
+def _config(broken: Path, output_dir: Path, num_workers: int = 2):
+    from lerobot_korr.envs.configs import FurnitureEnvConfig
+    from lerobot_korr.policy.configuration_korr import KORRConfig
+    from lerobot_korr.rl.config import KORRTrainConfig, PPOConfig, RLEvalConfig
+
+    return KORRTrainConfig(
         env=FurnitureEnvConfig(task="reach", randomness="low"),
         policy=KORRConfig(
             device="cpu",
@@ -75,20 +80,61 @@ def test_residual_corrects_a_broken_base(tmp_path):
             warmup_iterations_critic=2,
         ),
         eval=RLEvalConfig(freq=5, n_episodes=32, at_start=True),
-        output_dir=tmp_path / "run",
+        output_dir=output_dir,
         num_envs=32,
-        num_workers=2,
+        num_workers=num_workers,
         steps_per_iteration=40,
         num_iterations=ITERATIONS,
         save_freq=10,
         seed=0,
     )
-    result = train(cfg)
-    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+
+
+def _check_learned(run: Path, best_success: float) -> None:
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     evals = [(r["iteration"], r["eval/success_rate"]) for r in rows if r.get("eval/success_rate") is not None]
     broken_success = evals[0][1]  # iteration 0: the residual's mean is 0, i.e. the broken base alone
     print("eval success by iteration:", evals)
     assert evals[0][0] == 0
-    assert result.best_success >= broken_success + MIN_GAIN, evals
-    best_info = json.loads((tmp_path / "run" / "best" / "eval_info.json").read_text())
-    assert best_info["eval/success_rate"] == result.best_success and best_info["iteration"] > 0
+    assert best_success >= broken_success + MIN_GAIN, evals
+    best_info = json.loads((run / "best" / "eval_info.json").read_text())
+    assert best_info["eval/success_rate"] == best_success and best_info["iteration"] > 0
+
+
+@pytest.mark.slow
+def test_residual_corrects_a_broken_base(tmp_path, broken_base):
+    from lerobot_korr.rl.trainer import train
+
+    torch.set_num_threads(1)
+    result = train(_config(broken_base, tmp_path / "run"))
+    _check_learned(tmp_path / "run", result.best_success)
+
+
+@pytest.mark.slow
+def test_two_processes_correct_it_as_well(tmp_path, broken_base):
+    """The same run over two trainer processes (torchrun, gloo on 127.0.0.1), 16 envs and one core each."""
+    cfg = _config(broken_base, tmp_path / "run", num_workers=1)
+    cfg.save(tmp_path / "train_config.json")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node=2",
+            "--master_addr=127.0.0.1",
+            f"--master_port={port}",
+            "-m",
+            "lerobot_korr.scripts.train_ppo",
+            f"--config_path={tmp_path / 'train_config.json'}",
+        ],
+        env={**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1"},
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    best = json.loads((tmp_path / "run" / "best" / "eval_info.json").read_text())["eval/success_rate"]
+    _check_learned(tmp_path / "run", best)

@@ -10,6 +10,7 @@ from lerobot_korr.rl.normalize import RewardNormalizer, RunningMeanStd
 from lerobot_korr.rl.ppo import (
     compute_gae,
     explained_variance,
+    moments,
     normalize_advantages,
     ppo_losses,
     warmup_cosine_factor,
@@ -123,24 +124,6 @@ def test_clipped_value_loss():
     assert terms.value_loss.item() == pytest.approx(3.24)
 
 
-def test_extra_loss_is_added():
-    kwargs = dict(new_value=torch.zeros(2), returns=torch.zeros(2), entropy=torch.zeros(2))
-    base = ppo_losses(
-        torch.zeros(2), torch.zeros(2), torch.ones(2), clip_coef=0.2, vf_coef=1, ent_coef=0, **kwargs
-    )
-    extra = ppo_losses(
-        torch.zeros(2),
-        torch.zeros(2),
-        torch.ones(2),
-        clip_coef=0.2,
-        vf_coef=1,
-        ent_coef=0,
-        extra_loss=torch.tensor(0.75),
-        **kwargs,
-    )
-    assert extra.total.item() == pytest.approx(base.total.item() + 0.75)
-
-
 def test_advantage_normalization():
     adv = normalize_advantages(torch.tensor([1.0, 2.0, 3.0, 6.0]))
     assert adv.mean().item() == pytest.approx(0.0, abs=1e-6)
@@ -148,11 +131,29 @@ def test_advantage_normalization():
     assert normalize_advantages(torch.tensor([5.0])).tolist() == [0.0]
 
 
+def test_advantage_normalization_with_the_statistics_of_the_whole_minibatch():
+    # Two ranks hold [1, 2] and [3, 6] of one minibatch: with the summed moments each normalizes its rows
+    # with the minibatch's mean 3 and std sqrt(14/3), as one process holding all four would.
+    parts = [torch.tensor([1.0, 2.0]), torch.tensor([3.0, 6.0])]
+    summed = moments(parts[0]) + moments(parts[1])
+    assert summed.tolist() == [4.0, 12.0, 50.0]
+    std = math.sqrt(14 / 3)
+    together = torch.cat([normalize_advantages(p, summed_moments=summed) for p in parts])
+    assert together.tolist() == pytest.approx([(a - 3) / std for a in (1, 2, 3, 6)], rel=1e-6)
+    assert torch.allclose(together, normalize_advantages(torch.cat(parts)))
+
+
 def test_explained_variance():
     target = torch.tensor([1.0, 2.0, 3.0])
     assert explained_variance(target, target) == pytest.approx(1.0)
     assert explained_variance(torch.full((3,), 2.0), target) == pytest.approx(0.0)
     assert math.isnan(explained_variance(target, torch.ones(3)))
+    # Summing each rank's moments gives the variances of the whole buffer.
+    predicted, target = torch.tensor([0.5, 2.0, 2.0, 5.0]), torch.tensor([1.0, 2.0, 3.0, 6.0])
+    other_rank = torch.cat([moments(target[2:]), moments(target[2:] - predicted[2:])])
+    share = explained_variance(predicted[:2], target[:2], sum_over_ranks=lambda m: m + other_rank)
+    # Var[target] = 14/3; residuals (0.5, 0, 1, 1) have mean 0.625 and variance 0.229167.
+    assert share == pytest.approx(1 - 0.6875 / 3 / (14 / 3)) == explained_variance(predicted, target)
 
 
 def test_warmup_then_cosine():

@@ -8,7 +8,7 @@ from rl_fixtures import PointEnvConfig, PointVecEnv, make_tiny_base, train_confi
 
 from lerobot_korr.rl.buffer import RolloutBuffer
 from lerobot_korr.rl.normalize import RewardNormalizer
-from lerobot_korr.rl.rollout import RolloutCollector, evaluate, observation_to_batch
+from lerobot_korr.rl.rollout import RolloutCollector, batched_to_device, evaluate, observation_to_batch
 from lerobot_korr.rl.trainer import default_make_policy
 
 GAMMA = 0.9
@@ -124,3 +124,35 @@ def test_unfinished_evaluation_episode_counts_as_failure(policy):
     stats = evaluate(policy, env, 2, 2, 0, "cpu", max_steps=4)
     assert stats.lengths == [4, 4] and stats.success_rate == 0.0
     assert np.isfinite(stats.mean_return)
+
+
+def test_batched_transfer_packs_every_key_into_one_copy_and_back():
+    batch = {
+        "observation.state": torch.arange(12.0).reshape(3, 4),
+        "observation.environment_state": -torch.arange(6.0).reshape(3, 2),
+        "observation.images.front": torch.rand(3, 3, 2, 2),
+    }
+    moved = batched_to_device(batch, "cpu")
+    assert list(moved) == list(batch)
+    assert all(moved[k].shape == v.shape and torch.equal(moved[k], v) for k, v in batch.items())
+    # One buffer underneath: the keys are views of consecutive slices of it.
+    storages = {v.untyped_storage().data_ptr() for v in moved.values()}
+    assert len(storages) == 1
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_training_on_the_gpu_keeps_buffer_and_update_there(tmp_path):
+    from rl_fixtures import make_point_env
+
+    from lerobot_korr.rl.trainer import Trainer
+
+    cfg = train_config(
+        tmp_path, make_tiny_base(tmp_path / "base"), num_iterations=2, eval={"at_start": False}
+    )
+    cfg.policy.device = "cuda"
+    trainer = Trainer(cfg, make_env=make_point_env)
+    result = trainer.run()
+    assert result.iterations == 2 and trainer.buffer.x.device.type == "cuda"
+    assert all(p.device.type == "cuda" for p in trainer.opt.actor_params + trainer.opt.critic_params)
+    batch = observation_to_batch(PointVecEnv(cfg.env, 2).reset(seed=0)[0], "cuda")
+    assert all(v.device.type == "cuda" for v in batch.values())

@@ -12,7 +12,9 @@ A checkpoint is written into a temporary sibling directory, flushed to disk, and
 temporary directory and leaves the previous checkpoint and `last` untouched.
 
 `training_state.pt` holds only tensors and plain Python values (optimizer states, RNG states, normalizer
-statistics) so it loads with `torch.load(weights_only=True)`; the policy weights are safetensors.
+statistics) so it loads with `torch.load(weights_only=True)`; the policy weights are safetensors. A run over
+several processes stores rank 0's RNG state under `rng` and the others' under `rank_rng`, and the reward
+normalizer's per-env returns of all ranks in env order, so its layout is that of one process.
 """
 
 from __future__ import annotations
@@ -172,6 +174,9 @@ def rng_state(generator: torch.Generator | None = None) -> dict[str, Any]:
         "numpy_cached_gaussian": float(np_cached),
         "torch": torch.get_rng_state(),
     }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        # The diffusion noise and residual samples of a policy on the GPU come from the device's generator.
+        state["cuda"] = torch.cuda.get_rng_state()
     if generator is not None:
         state["generator"] = generator.get_state()
     return state
@@ -195,6 +200,8 @@ def set_rng_state(state: dict[str, Any], generator: torch.Generator | None = Non
         )
     )
     torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state(state["cuda"])
     if generator is not None and "generator" in state:
         generator.set_state(state["generator"])
 

@@ -125,8 +125,8 @@ class RLEvalConfig:
     # Episodes per evaluation, run on seeds `seed, seed + 1, ..., seed + n_episodes - 1`.
     n_episodes: int = 32
     seed: int = 1_000_000
-    # Parallel eval envs; `None` uses the training `num_envs`. The undisturbed evaluation reuses the training
-    # vector env when this equals `num_envs`.
+    # Parallel eval envs (in all, split over the processes like `num_envs`); `None` uses the training
+    # `num_envs`. The undisturbed evaluation reuses the training vector env when this equals `num_envs`.
     num_envs: int | None = None
     # Also evaluate with the env's disturbances on (the paper's "w/" columns), in a second vector env.
     with_disturbance: bool = False
@@ -167,12 +167,14 @@ class KORRTrainConfig:
     # saved one on every shape-defining field; other fields (e.g. `num_iterations`) may change.
     resume: bool = False
     # Seeds torch/numpy/random and the training env resets (iteration i resets env k with
-    # `seed + i * num_envs + k`).
+    # `seed + i * num_envs + k`, whichever process steps env k).
     seed: int = 1000
-    # Parallel training envs and the processes that step them, the trainer's own included (it steps a
-    # share while the others step theirs; several envs each). 2 fits a 2-core machine; 0 or 1 steps
-    # every env in the trainer process.
+    # Parallel training envs, in all: a run over several processes (torchrun / accelerate launch) gives
+    # each process `num_envs / world_size` of them.
     num_envs: int = 16
+    # Processes that step one trainer process's envs, that process included (it steps a share while the
+    # others step theirs; several envs each). 2 fits a 2-core machine; 0 or 1 steps every env in the
+    # trainer process. With several trainer processes on a machine, give each its group of cores.
     num_workers: int = 2
     # Env steps per env per iteration; `None` uses the env's `episode_length` (one full episode, as ResiP).
     steps_per_iteration: int | None = None
@@ -189,7 +191,13 @@ class KORRTrainConfig:
     # are synchronous, so the env workers sit idle while the policy runs and inference can use every
     # core: on 2 cores, 2 threads ran the paper-sized diffusion base's whole loop 1.5x faster than 1 and
     # its PPO update 1.8x faster (`results/bench_train_2core.txt`). Use 1 on a machine shared with others.
+    # (torchrun and accelerate launch set OMP_NUM_THREADS=1 for each process they start.)
     torch_num_threads: int | None = None
+    # In a run over several processes: how long a process waits for the others at a synchronization point
+    # (every rollout step, every update minibatch, checkpoints) before the job is ended with an error
+    # naming the rank that fell behind. It bounds how long a hung process can stall the run; it must
+    # exceed the longest wait for rank 0's file writes (a checkpoint) and the base's loading at start-up.
+    distributed_timeout_s: float = 300.0
 
     def validate(self) -> None:
         """Fill derived defaults and check cross-field constraints (called by the trainer, like LeRobot's)."""
@@ -210,6 +218,8 @@ class KORRTrainConfig:
             raise ValueError(
                 f"num_workers must be >= 0 (0 steps the envs in the trainer process), got {self.num_workers}"
             )
+        if not self.distributed_timeout_s > 0:
+            raise ValueError(f"distributed_timeout_s must be > 0, got {self.distributed_timeout_s}")
         if self.keep_last_n_checkpoints < 0:
             raise ValueError(f"keep_last_n_checkpoints must be >= 0, got {self.keep_last_n_checkpoints}")
         if self.steps_per_iteration is None:
@@ -233,6 +243,10 @@ class KORRTrainConfig:
             now = dt.datetime.now()
             self.output_dir = Path("outputs/train") / f"{now:%Y-%m-%d}/{now:%H-%M-%S}_{self.job_name}"
         self.output_dir = Path(self.output_dir)
+
+    def check_output_dir(self) -> None:
+        """Refuse to start a new run in a non-empty `output_dir` (only the process that writes it checks)."""
+        assert self.output_dir is not None, "call validate() first"
         if not self.resume and self.output_dir.is_dir() and any(self.output_dir.iterdir()):
             raise FileExistsError(
                 f"Output directory {self.output_dir} already exists and resume is False. "

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
+
+from lerobot_korr.rl.ppo import moments
 
 
 class RunningMeanStd:
@@ -14,9 +18,11 @@ class RunningMeanStd:
         self.var = torch.ones((), dtype=torch.float64)
         self.count = torch.tensor(epsilon, dtype=torch.float64)
 
-    def update(self, batch: Tensor) -> None:
-        batch = batch.detach().to(torch.float64).reshape(-1)
-        batch_mean, batch_var, batch_count = batch.mean(), batch.var(unbiased=False), batch.numel()
+    def update(self, batch: Tensor, sum_over_ranks: Callable[[Tensor], Tensor] = lambda m: m) -> None:
+        """Add a batch; with `sum_over_ranks`, the batch is every rank's share together."""
+        batch_count, batch_sum, batch_squares = sum_over_ranks(moments(batch))
+        batch_mean = batch_sum / batch_count
+        batch_var = (batch_squares / batch_count - batch_mean**2).clamp_min(0.0)
         delta = batch_mean - self.mean
         total = self.count + batch_count
         self.mean = self.mean + delta * batch_count / total
@@ -27,12 +33,22 @@ class RunningMeanStd:
 
 class RewardNormalizer:
     """gymnasium's `NormalizeReward` for a batch of envs: r / sqrt(Var[G] + eps), G the discounted return
-    tracked per env and reset at episode ends. With `enabled=False` rewards pass through unchanged."""
+    tracked per env and reset at episode ends. With `enabled=False` rewards pass through unchanged.
+
+    In a run over several processes each rank tracks its own envs' returns, and `sum_over_ranks` makes the
+    statistics those of all envs, identical on every rank."""
 
     def __init__(
-        self, num_envs: int, gamma: float, clip: float, enabled: bool, epsilon: float = 1e-8
+        self,
+        num_envs: int,
+        gamma: float,
+        clip: float,
+        enabled: bool,
+        epsilon: float = 1e-8,
+        sum_over_ranks: Callable[[Tensor], Tensor] = lambda m: m,
     ) -> None:
         self.enabled, self.gamma, self.clip, self.epsilon = enabled, gamma, clip, epsilon
+        self.sum_over_ranks = sum_over_ranks
         self.returns = torch.zeros(num_envs, dtype=torch.float64)
         self.stats = RunningMeanStd()
 
@@ -40,7 +56,7 @@ class RewardNormalizer:
         if not self.enabled:
             return reward
         self.returns = self.returns * self.gamma + reward.to(torch.float64)
-        self.stats.update(self.returns)
+        self.stats.update(self.returns, self.sum_over_ranks)
         scaled = reward.to(torch.float64) / torch.sqrt(self.stats.var + self.epsilon)
         self.returns = torch.where(done.bool(), torch.zeros_like(self.returns), self.returns)
         return scaled.clamp(-self.clip, self.clip).to(reward.dtype)

@@ -4,6 +4,7 @@ learning-rate schedule. Pure functions of tensors, so each is tested against han
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -60,12 +61,38 @@ class PPOLossTerms:
     clip_fraction: Tensor
 
 
-def normalize_advantages(advantages: Tensor, eps: float = 1e-8) -> Tensor:
-    """Zero-mean, unit-std advantages; a single-element batch is only centred (its std is undefined)."""
-    centred = advantages - advantages.mean()
-    if advantages.numel() < 2:
+def moments(values: Tensor) -> Tensor:
+    """(count, sum, sum of squares) in float64: summed over ranks, they give the global mean and std."""
+    values = values.detach().to(torch.float64)
+    return torch.stack(
+        [
+            torch.tensor(values.numel(), dtype=torch.float64, device=values.device),
+            values.sum(),
+            values.square().sum(),
+        ]
+    )
+
+
+def mean_std(summed: Tensor) -> tuple[float, float]:
+    """Mean and (unbiased) std from `moments`; the std of fewer than 2 values is taken as undefined (nan)."""
+    count, total, squares = (float(v) for v in summed)
+    mean = total / count
+    if count < 2:
+        return mean, math.nan
+    return mean, math.sqrt(max(squares - count * mean * mean, 0.0) / (count - 1))
+
+
+def normalize_advantages(
+    advantages: Tensor, summed_moments: Tensor | None = None, eps: float = 1e-8
+) -> Tensor:
+    """Zero-mean, unit-std advantages. The statistics are those of `summed_moments` (the `moments` of the
+    whole minibatch, summed over the ranks that hold it) or else of `advantages` itself. A single-element
+    batch is only centred (its std is undefined)."""
+    mean, std = mean_std(moments(advantages) if summed_moments is None else summed_moments)
+    centred = advantages - mean
+    if math.isnan(std):
         return centred
-    return centred / (advantages.std() + eps)
+    return centred / (std + eps)
 
 
 def ppo_losses(
@@ -81,9 +108,8 @@ def ppo_losses(
     ent_coef: float,
     old_value: Tensor | None = None,
     clip_vloss: bool = False,
-    extra_loss: Tensor | None = None,
 ) -> PPOLossTerms:
-    """The minimized objective -L_ppo = -L_clip + c1 L_vf - c2 L_S (+ an extra term, the dynamics loss).
+    """The minimized objective -L_ppo = -L_clip + c1 L_vf - c2 L_S, each term a mean over the rows given.
 
     `advantages` are used as given (normalize them before, per minibatch, if wanted).
     """
@@ -107,8 +133,6 @@ def ppo_losses(
 
     entropy_mean = entropy.mean()
     total = policy_loss + vf_coef * value_loss - ent_coef * entropy_mean
-    if extra_loss is not None:
-        total = total + extra_loss
 
     # Diagnostics, without gradients: the low-variance KL estimator (r - 1) - log r, and how often the
     # ratio left the trust region.
@@ -125,12 +149,16 @@ def ppo_losses(
     )
 
 
-def explained_variance(predicted: Tensor, target: Tensor) -> float:
-    """1 - Var[target - predicted] / Var[target]: 1 is a perfect critic, <= 0 no better than a constant."""
-    var_target = target.var()
-    if var_target.item() == 0:
+def explained_variance(
+    predicted: Tensor, target: Tensor, sum_over_ranks: Callable[[Tensor], Tensor] = lambda m: m
+) -> float:
+    """1 - Var[target - predicted] / Var[target]: 1 is a perfect critic, <= 0 no better than a constant.
+    `sum_over_ranks` sums the moments of each rank's share, so the variances are the global ones."""
+    summed = sum_over_ranks(torch.cat([moments(target), moments(target - predicted)]))
+    var_target = mean_std(summed[:3])[1] ** 2
+    if not var_target > 0:
         return float("nan")
-    return float(1.0 - (target - predicted).var() / var_target)
+    return float(1.0 - mean_std(summed[3:])[1] ** 2 / var_target)
 
 
 def warmup_cosine_factor(iteration: int, warmup: int, total: int, min_ratio: float) -> float:

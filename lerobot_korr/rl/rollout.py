@@ -26,10 +26,23 @@ class RolloutInterrupted(Exception):
 
 
 def observation_to_batch(obs: Mapping[str, Any], device: torch.device | str) -> dict[str, Tensor]:
-    """Raw vector-env observation (numpy, env keys) -> LeRobot batch (`observation.state`, ...)."""
+    """Raw vector-env observation (numpy, env keys) -> LeRobot batch (`observation.state`, ...) on `device`.
+    The envs run on CPU workers; to a GPU the whole batch moves in one transfer."""
     arrays = {k: np.ascontiguousarray(v) for k, v in obs.items() if isinstance(v, np.ndarray)}
     batch = preprocess_observation(arrays)
-    return {k: v.to(device) for k, v in batch.items()}
+    if torch.device(device).type == "cpu":
+        return batch
+    return batched_to_device(batch, device)
+
+
+def batched_to_device(batch: Mapping[str, Tensor], device: torch.device | str) -> dict[str, Tensor]:
+    """Move float32 tensors with one copy: packed into one buffer, moved, and split into views again
+    (one copy per step instead of one per key, each with its own launch and synchronization)."""
+    if not batch or any(v.dtype != torch.float32 for v in batch.values()):
+        return {k: v.to(device) for k, v in batch.items()}
+    packed = torch.cat([v.reshape(-1) for v in batch.values()]).to(device, non_blocking=True)
+    parts = packed.split([v.numel() for v in batch.values()])
+    return {k: part.view(v.shape) for (k, v), part in zip(batch.items(), parts, strict=True)}
 
 
 def _select_rows(obs: Mapping[str, Any], rows: np.ndarray) -> dict[str, np.ndarray]:
@@ -50,6 +63,15 @@ class EpisodeStats:
     returns: list[float] = field(default_factory=list)
     lengths: list[int] = field(default_factory=list)
     successes: list[bool] = field(default_factory=list)
+
+    @classmethod
+    def merged(cls, parts: list[EpisodeStats]) -> EpisodeStats:
+        """The episodes of several collections (e.g. every rank's), in order."""
+        return cls(
+            returns=[r for p in parts for r in p.returns],
+            lengths=[n for p in parts for n in p.lengths],
+            successes=[s for p in parts for s in p.successes],
+        )
 
     @property
     def count(self) -> int:
@@ -135,15 +157,8 @@ class RolloutCollector:
             batch = observation_to_batch(self.obs, self.device)
             check_finite_observation(batch, f"rollout step {t}")
             x, a_base, out, a_exe, env_action = policy_step(policy, batch, deterministic=False)
-            try:
-                next_obs, reward, terminated, truncated, info = self.vec_env.step(env_action)
-            except Exception:
-                # A Ctrl-C also reaches the env workers, which then fail the step: that is the interruption,
-                # not an env bug.
-                if should_stop():
-                    self.needs_reset = True
-                    raise RolloutInterrupted(f"stop requested at rollout step {t}") from None
-                raise
+            # The env workers ignore SIGINT, so a Ctrl-C never fails this step: it is seen by should_stop.
+            next_obs, reward, terminated, truncated, info = self.vec_env.step(env_action)
             terminated = np.asarray(terminated, dtype=bool)
             truncated = np.asarray(truncated, dtype=bool)
             done = terminated | truncated
@@ -151,7 +166,7 @@ class RolloutCollector:
             success = np.asarray(info.get("is_success", np.zeros(self.num_envs, dtype=bool)), dtype=bool)
 
             done_t = torch.from_numpy(done)
-            reward_t = self.reward_normalizer(torch.from_numpy(raw_reward).float(), done_t)
+            reward_t = self.reward_normalizer(torch.from_numpy(raw_reward).float(), done_t).to(self.device)
             # Truncation at the episode cap is not failure: bootstrap with the value of the episode's last
             # observation (kept in `final_obs`, since the env has already reset that row).
             bootstrap_rows = np.nonzero(truncated & ~terminated)[0]
@@ -160,8 +175,8 @@ class RolloutCollector:
                 final_batch = observation_to_batch(_select_rows(final_obs, bootstrap_rows), self.device)
                 check_finite_observation(final_batch, f"final observation at rollout step {t}")
                 with torch.no_grad():
-                    final_value = policy.get_value(policy.state_vector(final_batch)).cpu()
-                reward_t[torch.from_numpy(bootstrap_rows)] += self.gamma * final_value
+                    final_value = policy.get_value(policy.state_vector(final_batch))
+                reward_t[torch.from_numpy(bootstrap_rows).to(self.device)] += self.gamma * final_value
 
             buffer.add(x, a_base, out.residual, a_exe, out.log_prob, out.value, reward_t, done_t)
 

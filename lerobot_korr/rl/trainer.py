@@ -43,9 +43,16 @@ from lerobot_korr.rl.config import (
     replace_env,
     shape_field_changes,
 )
+from lerobot_korr.rl.distributed import SINGLE_PROCESS, Distributed
 from lerobot_korr.rl.metrics import CURVE_PNG, MetricsWriter, WandBRun, plot_training_curve
 from lerobot_korr.rl.normalize import RewardNormalizer
-from lerobot_korr.rl.ppo import explained_variance, normalize_advantages, ppo_losses, warmup_cosine_factor
+from lerobot_korr.rl.ppo import (
+    explained_variance,
+    moments,
+    normalize_advantages,
+    ppo_losses,
+    warmup_cosine_factor,
+)
 from lerobot_korr.rl.rollout import (
     EpisodeStats,
     NonFiniteError,
@@ -222,9 +229,17 @@ def ppo_update(
     cfg: KORRTrainConfig,
     generator: torch.Generator,
     train_actor: bool = True,
+    dist: Distributed = SINGLE_PROCESS,
 ) -> dict[str, float]:
-    """`update_epochs` passes of minibatch PPO + dynamics loss over the buffer; early stop at `target_kl`."""
+    """`update_epochs` passes of minibatch PPO + dynamics loss over the buffer; early stop at `target_kl`.
+
+    Over several processes each rank holds its envs' rows of every minibatch. It computes its share of each
+    of the minibatch's means (the mean over its rows, weighted by its part of the rows); the shares and
+    their gradients are summed over the ranks, and every rank takes the same step. That is the update of
+    one process holding every env, minibatch for minibatch; in one process the shares are the means.
+    """
     ppo = cfg.ppo
+    params = [*opt.actor_params, *opt.critic_params]
     sums: dict[str, float] = {}
     count = 0
     epochs_done = 0
@@ -232,44 +247,65 @@ def ppo_update(
     for epoch in range(ppo.update_epochs):
         epoch_kl = []
         for minibatch_index, mb in enumerate(buffer.minibatches(ppo.num_minibatches, generator)):
-            # Re-score the stored residual sample under the current actor, on the same (x, a_base).
-            out = policy.get_action_and_value(mb.x, mb.a_base, residual=mb.residual)
+            # The whole minibatch's advantage statistics and number of within-episode transitions.
+            summed = dist.all_sum(torch.cat([moments(mb.advantages), mb.dynamics_mask.double().sum()[None]]))
+            rows_share = mb.size / mb.global_size
+            local_masked = float(mb.dynamics_mask.sum())
+            # The dynamics loss is a mean over the masked rows (0 where a rank has none of them).
+            masked_share = max(local_masked, 1.0) / max(float(summed[3]), 1.0)
 
-            advantages = normalize_advantages(mb.advantages) if ppo.norm_adv else mb.advantages
+            opt.actor.zero_grad(set_to_none=True)
+            opt.critic.zero_grad(set_to_none=True)
+            shares = torch.zeros(7, device=mb.advantages.device)
+            if mb.size:  # a rank may hold none of a small minibatch's rows
+                # Re-score the stored residual sample under the current actor, on the same (x, a_base).
+                out = policy.get_action_and_value(mb.x, mb.a_base, residual=mb.residual)
+                advantages = mb.advantages
+                if ppo.norm_adv:
+                    advantages = normalize_advantages(advantages, summed_moments=summed[:3])
 
-            # The Koopman (or MLP) prediction loss on the same minibatch, on within-episode transitions only.
-            # With weight 0 it is only logged, so no (zero) gradient reaches the dynamics through it.
-            with torch.set_grad_enabled(ppo.dynamics_coef > 0):
-                dynamics_loss = policy.dynamics_loss(mb.x, mb.a_exe, mb.x_next, mask=mb.dynamics_mask)
+                # The Koopman (or MLP) prediction loss on the same minibatch, on within-episode transitions
+                # only. With weight 0 it is only logged, so no (zero) gradient reaches the dynamics.
+                with torch.set_grad_enabled(ppo.dynamics_coef > 0):
+                    dynamics_loss = policy.dynamics_loss(mb.x, mb.a_exe, mb.x_next, mask=mb.dynamics_mask)
 
-            terms = ppo_losses(
-                out.log_prob,
-                mb.log_prob,
-                advantages,
-                out.value,
-                mb.returns,
-                out.entropy,
-                clip_coef=ppo.clip_coef,
-                vf_coef=ppo.vf_coef,
-                ent_coef=ppo.ent_coef,
-                old_value=mb.value,
-                clip_vloss=ppo.clip_vloss,
-                extra_loss=ppo.dynamics_coef * dynamics_loss if ppo.dynamics_coef > 0 else None,
-            )
-            if not torch.isfinite(terms.total):
-                parts = {
-                    "policy": terms.policy_loss.item(),
-                    "value": terms.value_loss.item(),
-                    "entropy": terms.entropy.item(),
-                    "dynamics": float(dynamics_loss.detach()),
-                }
+                terms = ppo_losses(
+                    out.log_prob,
+                    mb.log_prob,
+                    advantages,
+                    out.value,
+                    mb.returns,
+                    out.entropy,
+                    clip_coef=ppo.clip_coef,
+                    vf_coef=ppo.vf_coef,
+                    ent_coef=ppo.ent_coef,
+                    old_value=mb.value,
+                    clip_vloss=ppo.clip_vloss,
+                )
+                loss = rows_share * terms.total
+                if ppo.dynamics_coef > 0:
+                    loss = loss + ppo.dynamics_coef * masked_share * dynamics_loss
+                loss.backward()
+                shares = torch.stack(
+                    [
+                        rows_share * terms.policy_loss,
+                        rows_share * terms.value_loss,
+                        rows_share * terms.entropy,
+                        masked_share * dynamics_loss,
+                        loss,
+                        rows_share * terms.approx_kl,
+                        rows_share * terms.clip_fraction,
+                    ]
+                ).detach()
+            policy_loss, value_loss, entropy, dynamics, total, approx_kl, clip_fraction = dist.sum_gradients(
+                params, shares
+            ).tolist()
+            if not math.isfinite(total):
+                parts = {"policy": policy_loss, "value": value_loss, "entropy": entropy, "dynamics": dynamics}
                 raise NonFiniteError(
                     f"non-finite loss in epoch {epoch}, minibatch {minibatch_index}: {parts}"
                 )
 
-            opt.actor.zero_grad(set_to_none=True)
-            opt.critic.zero_grad(set_to_none=True)
-            terms.total.backward()
             # Clip each group on its own: the critic's large early value gradients must not shrink the
             # actor's step.
             actor_grad_norm = nn.utils.clip_grad_norm_(opt.actor_params, ppo.max_grad_norm)
@@ -279,28 +315,31 @@ def ppo_update(
             opt.critic.step()
 
             values = {
-                "loss/policy": terms.policy_loss.item(),
-                "loss/value": terms.value_loss.item(),
-                "loss/entropy": terms.entropy.item(),
-                "loss/dynamics": float(dynamics_loss.detach()),
-                "loss/total": terms.total.item(),
-                "ppo/approx_kl": terms.approx_kl.item(),
-                "ppo/clip_fraction": terms.clip_fraction.item(),
+                "loss/policy": policy_loss,
+                "loss/value": value_loss,
+                "loss/entropy": entropy,
+                "loss/dynamics": dynamics,
+                "loss/total": total,
+                "ppo/approx_kl": approx_kl,
+                "ppo/clip_fraction": clip_fraction,
                 "grad_norm/actor": float(actor_grad_norm),
                 "grad_norm/critic": float(critic_grad_norm),
             }
             for k, v in values.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1
-            epoch_kl.append(terms.approx_kl.item())
+            epoch_kl.append(approx_kl)
         epochs_done = epoch + 1
-        # Early stop once the policy has moved too far from the one that collected the data.
+        # Early stop once the policy has moved too far from the one that collected the data. The KL is the
+        # global one, so every rank leaves the loop at the same epoch.
         if ppo.target_kl is not None and sum(epoch_kl) / len(epoch_kl) > ppo.target_kl:
             break
     policy.eval()
     stats = {k: v / max(count, 1) for k, v in sums.items()}
     stats["ppo/epochs"] = epochs_done
-    stats["ppo/explained_variance"] = explained_variance(buffer.value.flatten(), buffer.returns.flatten())
+    stats["ppo/explained_variance"] = explained_variance(
+        buffer.value.flatten(), buffer.returns.flatten(), dist.all_sum
+    )
     return stats
 
 
@@ -309,10 +348,15 @@ def ppo_update(
 
 
 class StopFlag:
-    """Set by the first SIGINT/SIGTERM: the loop saves a checkpoint and exits. A second one aborts at once."""
+    """Set by the first SIGINT/SIGTERM: the loop saves a checkpoint and exits. A second one aborts at once,
+    unless it comes within a second of the first: under torchrun, a Ctrl-C reaches each trainer process
+    from the terminal and again from the launcher, which forwards it."""
+
+    REPEAT_WINDOW_S = 1.0
 
     def __init__(self) -> None:
         self.requested = False
+        self._requested_at = 0.0
         self._previous: dict[int, Any] = {}
 
     def __call__(self) -> bool:
@@ -320,8 +364,10 @@ class StopFlag:
 
     def _handle(self, signum: int, frame: Any) -> None:
         if self.requested:
+            if time.monotonic() - self._requested_at < self.REPEAT_WINDOW_S:
+                return
             raise KeyboardInterrupt
-        self.requested = True
+        self.requested, self._requested_at = True, time.monotonic()
         logger.warning("Stop requested (%s): saving a checkpoint and exiting.", signal.Signals(signum).name)
 
     @contextlib.contextmanager
@@ -350,7 +396,17 @@ class TrainResult:
     best_dir: Path | None
     last_checkpoint: Path | None
     interrupted: bool
+    # The metrics rows (of this process's session; rank 0 alone keeps those of an earlier one).
     rows: list[dict[str, Any]]
+
+
+@dataclass
+class ResumePoint:
+    """What rank 0 read from the checkpoint a resumed run continues from."""
+
+    checkpoint: Path
+    state: dict[str, Any]
+    meta: dict[str, Any]
 
 
 def _seed_everything(seed: int) -> None:
@@ -373,7 +429,12 @@ def _stats_row(prefix: str, stats: EpisodeStats) -> dict[str, Any]:
 
 
 class Trainer:
-    """Holds the run's state; `run()` executes the iterations. Use `train(cfg)` for the whole thing."""
+    """Holds the run's state; `run()` executes the iterations. Use `train(cfg)` for the whole thing.
+
+    Started by torchrun or accelerate launch, every process runs this same loop on its share of the envs
+    (`Distributed` says which); the update, the episode statistics and the stop decisions are global, and
+    only rank 0 touches the run directory, the logs, the Hub and W&B.
+    """
 
     def __init__(
         self,
@@ -381,8 +442,16 @@ class Trainer:
         make_policy: PolicyFactory | None = None,
         make_env: EnvFactory | None = None,
         on_iteration_end: Callable[[Trainer, dict[str, Any]], None] | None = None,
+        dist: Distributed | None = None,
     ) -> None:
+        self.dist = dist or _join(cfg)
+        # Compared before `validate` fills in per-process defaults (the time-stamped output_dir).
+        self.dist.check_same_config(cfg.to_dict())
         cfg.validate()
+        cfg.output_dir = Path(self.dist.broadcast(str(cfg.output_dir), "output_dir"))
+        # This rank's envs: columns env_offset ... env_offset + num_envs - 1 of the rollout.
+        self.env_offset, self.num_envs = self.dist.env_slice(cfg.num_envs)
+        self.num_eval_envs = self.dist.env_slice(cfg.eval.num_envs or cfg.num_envs, "eval.num_envs")[1]
         self.cfg = cfg
         self.make_policy = make_policy or default_make_policy
         self.make_env = make_env or default_make_env
@@ -415,16 +484,28 @@ class Trainer:
             )
         return ckpt
 
-    def setup(self) -> None:
-        cfg = self.cfg
+    def _open_run_dir(self) -> ResumePoint | None:
+        """Check the run directory and read the checkpoint to resume from (rank 0's job)."""
+        self.cfg.check_output_dir()
         check_writable(self.output_dir)
-        resume_ckpt = self._resume_source()
+        ckpt = self._resume_source()
+        if ckpt is None:
+            return None
+        state, meta = load_training_state(ckpt / TRAINING_STATE_DIR)
+        return ResumePoint(ckpt, state, meta)
+
+    def setup(self) -> None:
+        cfg, dist = self.cfg, self.dist
+        resume = dist.on_main(self._open_run_dir, "opening the run directory")
         if cfg.torch_num_threads is not None:
             torch.set_num_threads(cfg.torch_num_threads)
         _seed_everything(cfg.seed)
-        self.device = torch.device(getattr(cfg.policy, "device", None) or "cpu")
+        self.device = dist.device
 
-        self.policy = self.make_policy(cfg, resume_ckpt / PRETRAINED_DIR if resume_ckpt else None)
+        # Rank 0 loads a resumed policy; the others build a fresh one and receive its weights below.
+        pretrained_dir = resume.checkpoint / PRETRAINED_DIR if resume else None
+        with dist.together("building the policy"):
+            self.policy = self.make_policy(cfg, dist.main_only(lambda: pretrained_dir))
         self.policy.eval()
         # Refuse before any rollout (and before spawning env workers) when the features disagree.
         from lerobot.envs.utils import env_to_policy_features
@@ -432,44 +513,78 @@ class Trainer:
         check_features(env_to_policy_features(cfg.env), self.policy)
 
         self.opt = make_optimizers(self.policy, cfg)
+        dist.broadcast_parameters([*self.opt.actor_params, *self.opt.critic_params])
+        # The minibatch order: drawn alike on every rank, so their rows make up the same minibatches.
         self.generator = torch.Generator().manual_seed(cfg.seed)
+        dist.seed_rank(cfg.seed)
         self.reward_normalizer = RewardNormalizer(
-            cfg.num_envs, cfg.ppo.gamma, cfg.ppo.reward_clip, enabled=cfg.ppo.normalize_reward
+            self.num_envs,
+            cfg.ppo.gamma,
+            cfg.ppo.reward_clip,
+            enabled=cfg.ppo.normalize_reward,
+            sum_over_ranks=lambda m: dist.sum_small(m, "reward normalization"),
         )
-        if resume_ckpt is not None:
-            state, meta = load_training_state(resume_ckpt / TRAINING_STATE_DIR)
-            self.opt.actor.load_state_dict(state["actor_optimizer"])
-            self.opt.critic.load_state_dict(state["critic_optimizer"])
-            self.reward_normalizer.load_state_dict(state["reward_normalizer"])
-            set_rng_state(state["rng"], self.generator)
-            self.iteration = int(meta["iteration"])
-            self.env_steps = int(meta["env_steps"])
-            self.best_success = -math.inf if meta["best_success"] is None else float(meta["best_success"])
-            self.best_iteration = meta.get("best_iteration")
-            logger.info(
-                "Resuming from %s (iteration %d, %d env steps)", resume_ckpt, self.iteration, self.env_steps
-            )
-        cfg.save(self.output_dir / TRAIN_CONFIG_NAME)
-        self.metrics = MetricsWriter(
-            self.output_dir, resume_from_iteration=self.iteration if resume_ckpt else None
+        if resume is not None:
+            self._restore(resume)
+        # Written after the policy is built: it pins the base's resolved revision into the config.
+        dist.on_main(lambda: cfg.save(self.output_dir / TRAIN_CONFIG_NAME), "writing train_config.json")
+        self.metrics = dist.main_only(
+            lambda: MetricsWriter(self.output_dir, resume_from_iteration=self.iteration if resume else None)
         )
-        self.wandb = WandBRun(cfg) if cfg.wandb.enable and cfg.wandb.project else None
+        # A run resumed at iteration 0 (stopped in its first rollout) may have logged its start evaluation.
+        self.start_evaluated = dist.broadcast(bool(self.metrics and self.metrics.rows), "metrics")
+        use_wandb = cfg.wandb.enable and cfg.wandb.project
+        self.wandb = dist.main_only(lambda: WandBRun(cfg)) if use_wandb else None
 
-        self.vec_env = self.make_env(cfg.env, cfg.num_envs, cfg.num_workers)
+        with dist.together("building the envs"):
+            self.vec_env = self.make_env(cfg.env, self.num_envs, cfg.num_workers)
         self._envs.append(self.vec_env)
         self.buffer: RolloutBuffer | None = None
         self.collector = RolloutCollector(
             self.vec_env,
             self.policy,
-            cfg.num_envs,
+            self.num_envs,
             self.device,
             cfg.ppo.gamma,
             cfg.ppo.gae_lambda,
             self.reward_normalizer,
         )
-        obs = self.collector.reset(seed=cfg.seed)
+        obs = self.collector.reset(seed=self._reset_seed(0))
         check_env_spaces(self.vec_env, obs, self.policy)
         self._eval_envs: dict[str, tuple[Any, int]] = {}
+
+    def _restore(self, resume: ResumePoint) -> None:
+        state, meta = resume.state, resume.meta
+        self.opt.actor.load_state_dict(state["actor_optimizer"])
+        self.opt.critic.load_state_dict(state["critic_optimizer"])
+        normalizer = dict(state["reward_normalizer"])
+        normalizer["returns"] = normalizer["returns"][self.env_offset : self.env_offset + self.num_envs]
+        self.reward_normalizer.load_state_dict(normalizer)
+        self.iteration = int(meta["iteration"])
+        self.env_steps = int(meta["env_steps"])
+        self.best_success = -math.inf if meta["best_success"] is None else float(meta["best_success"])
+        self.best_iteration = meta.get("best_iteration")
+        rank_rng = [state["rng"], *state.get("rank_rng", [])]
+        saved_world = int(meta.get("world_size", 1))
+        if saved_world == self.dist.world_size:
+            set_rng_state(rank_rng[self.dist.rank], self.generator)
+        else:
+            # Rank 0's state holds the shared minibatch generator; the others start fresh streams.
+            set_rng_state(rank_rng[0], self.generator)
+            self.dist.seed_rank(self.cfg.seed + self.iteration)
+            logger.warning(
+                "The checkpoint was written by %d processes, this run has %d: the ranks' random streams "
+                "are re-seeded, so the run continues but will not match an uninterrupted one.",
+                saved_world,
+                self.dist.world_size,
+            )
+        logger.info(
+            "Resuming from %s (iteration %d, %d env steps)", resume.checkpoint, self.iteration, self.env_steps
+        )
+
+    def _reset_seed(self, iteration: int) -> int:
+        # Env k of the whole run resets with seed + iteration * num_envs + k, whichever rank steps it.
+        return self.cfg.seed + iteration * self.cfg.num_envs + self.env_offset
 
     def close(self) -> None:
         for env in self._envs:
@@ -481,14 +596,15 @@ class Trainer:
 
     def _eval_env(self, disturbed: bool) -> tuple[Any, int]:
         cfg = self.cfg
-        n = cfg.eval.num_envs or cfg.num_envs
+        n = self.num_eval_envs
         key = "disturbed" if disturbed else "clean"
         if key not in self._eval_envs:
-            if not disturbed and n == cfg.num_envs:
+            if not disturbed and n == self.num_envs:
                 self._eval_envs[key] = (self.vec_env, n)
             else:
                 env_cfg = replace_env(cfg.env, disturbance=disturbed)
-                env = self.make_env(env_cfg, n, min(cfg.num_workers, n))
+                with self.dist.together("building the evaluation envs"):
+                    env = self.make_env(env_cfg, n, min(cfg.num_workers, n))
                 self._envs.append(env)
                 self._eval_envs[key] = (env, n)
         return self._eval_envs[key]
@@ -501,14 +617,18 @@ class Trainer:
         cfg = self.cfg
         row: dict[str, Any] = {}
         t0 = time.perf_counter()
+        # This rank's episodes: seeds eval.seed + first, ..., in a share of the run's n_episodes.
+        first, count = self.dist.share(cfg.eval.n_episodes)
         for disturbed in (False, True) if cfg.eval.with_disturbance else (False,):
             env, n = self._eval_env(disturbed)
-            stats = evaluate(
-                self.policy, env, n, cfg.eval.n_episodes, cfg.eval.seed, self.device, self._max_eval_steps()
-            )
+            prefix = "eval_disturbed" if disturbed else "eval"
+            with self.dist.together(prefix):
+                local = evaluate(
+                    self.policy, env, n, count, cfg.eval.seed + first, self.device, self._max_eval_steps()
+                )
+            stats = EpisodeStats.merged(self.dist.gather(local, prefix))
             if env is self.vec_env:
                 self.collector.needs_reset = True
-            prefix = "eval_disturbed" if disturbed else "eval"
             row.update(_stats_row(prefix, stats))
         row["eval/time_s"] = time.perf_counter() - t0
         key = "eval_disturbed/success_rate" if cfg.eval.select_best_by == "disturbed" else "eval/success_rate"
@@ -525,45 +645,56 @@ class Trainer:
             save_policy_dir(self.policy, tmp / PRETRAINED_DIR, self.cfg)
             (tmp / "eval_info.json").write_text(json.dumps(info, indent=2))
 
-        atomic_write_dir(self.output_dir / BEST_DIR, write)
+        self.dist.on_main(lambda: atomic_write_dir(self.output_dir / BEST_DIR, write), "saving best policy")
 
     # -- checkpoints --------------------------------------------------------------------------------------
 
-    def _training_state(self, snapshot: dict[str, Any] | None) -> dict[str, Any]:
-        snapshot = snapshot or self._snapshot()
-        return {
+    def _snapshot(self) -> dict[str, Any]:
+        """This rank's part of the training state: its random streams and its envs' return trackers."""
+        return {"rng": rng_state(self.generator), "reward_normalizer": self.reward_normalizer.state_dict()}
+
+    def _training_state(self, snapshots: list[dict[str, Any]]) -> dict[str, Any]:
+        """The training state from every rank's snapshot, laid out as one process's (plus `rank_rng`)."""
+        normalizer = dict(snapshots[0]["reward_normalizer"])
+        normalizer["returns"] = torch.cat([s["reward_normalizer"]["returns"] for s in snapshots])
+        state = {
             "actor_optimizer": self.opt.actor.state_dict(),
             "critic_optimizer": self.opt.critic.state_dict(),
-            "reward_normalizer": snapshot["reward_normalizer"],
-            "rng": snapshot["rng"],
+            "reward_normalizer": normalizer,
+            "rng": snapshots[0]["rng"],
         }
-
-    def _snapshot(self) -> dict[str, Any]:
-        return {"rng": rng_state(self.generator), "reward_normalizer": self.reward_normalizer.state_dict()}
+        if len(snapshots) > 1:
+            state["rank_rng"] = [s["rng"] for s in snapshots[1:]]
+        return state
 
     def save_checkpoint(self, snapshot: dict[str, Any] | None = None, tag: str = "") -> Path:
         """Checkpoint the state after `self.iteration` completed iterations (atomically; `last` moves to it
-        unless `tag` marks a diagnostic checkpoint, e.g. after a non-finite loss)."""
+        unless `tag` marks a diagnostic checkpoint, e.g. after a non-finite loss). Every rank calls it with
+        its snapshot; rank 0 writes."""
         name = f"{self.iteration:06d}{tag}"
-        state = self._training_state(snapshot)
+        state = self._training_state(self.dist.gather(snapshot or self._snapshot(), "checkpoint"))
         best = None if self.best_success == -math.inf else self.best_success
         meta = {
             "iteration": self.iteration,
             "env_steps": self.env_steps,
             "best_success": best,
             "best_iteration": self.best_iteration,
+            "world_size": self.dist.world_size,
         }
 
         def write(tmp: Path) -> None:
             save_policy_dir(self.policy, tmp / PRETRAINED_DIR, self.cfg)
             save_training_state(tmp / TRAINING_STATE_DIR, state, meta)
 
-        path = atomic_write_dir(self.checkpoints_dir / name, write)
-        if not tag:
-            update_last_link(self.checkpoints_dir, name)
-            prune_checkpoints(self.checkpoints_dir, self.cfg.keep_last_n_checkpoints)
-        logger.info("Saved checkpoint %s", path)
-        return path
+        def save() -> Path:
+            path = atomic_write_dir(self.checkpoints_dir / name, write)
+            if not tag:
+                update_last_link(self.checkpoints_dir, name)
+                prune_checkpoints(self.checkpoints_dir, self.cfg.keep_last_n_checkpoints)
+            logger.info("Saved checkpoint %s", path)
+            return path
+
+        return self.dist.on_main(save, f"saving checkpoint {name}")
 
     # -- the loop -----------------------------------------------------------------------------------------
 
@@ -573,20 +704,30 @@ class Trainer:
         with self.stop.installed():
             self.setup()
             state_dim, action_dim = self._dims()
-            self.buffer = RolloutBuffer(cfg.steps_per_iteration, cfg.num_envs, state_dim, action_dim)
+            self.buffer = RolloutBuffer(
+                cfg.steps_per_iteration,
+                self.num_envs,
+                state_dim,
+                action_dim,
+                device=self.device,
+                env_offset=self.env_offset,
+                total_envs=cfg.num_envs,
+            )
             progress = tqdm(
                 total=cfg.num_iterations * cfg.batch_size,
                 initial=self.env_steps,
                 unit="step",
                 desc="korr ppo",
                 dynamic_ncols=True,
+                disable=not self.dist.is_main,
             )
             try:
-                if cfg.eval.freq and cfg.eval.at_start and self.iteration == 0 and not self.metrics.rows:
+                if cfg.eval.freq and cfg.eval.at_start and self.iteration == 0 and not self.start_evaluated:
                     row = {"iteration": 0, "env_steps": 0, "time_s": 0.0, **self.run_evaluation()}
                     self._log(row)
                 t_start = time.perf_counter()
                 while self.iteration < cfg.num_iterations:
+                    self.dist.context = f"iteration {self.iteration + 1}"
                     snapshot = self._snapshot()
                     try:
                         row = self._iteration(progress)
@@ -612,16 +753,17 @@ class Trainer:
                     )
                     if self.on_iteration_end is not None:
                         self.on_iteration_end(self, row)
+                    stop = self.dist.anyone(self.stop.requested, "end of iteration")
                     last = self.iteration == cfg.num_iterations
-                    if self.iteration % cfg.save_freq == 0 or last or self.stop.requested:
+                    if self.iteration % cfg.save_freq == 0 or last or stop:
                         self.save_checkpoint()
-                    if self.stop.requested:
+                    if stop:
                         interrupted = True
                         break
             finally:
                 progress.close()
                 self.close()
-                if self.metrics.rows:
+                if self.metrics is not None and self.metrics.rows:
                     with contextlib.suppress(Exception):
                         plot_training_curve(
                             self.metrics.rows, self.output_dir / CURVE_PNG, title=str(cfg.job_name)
@@ -630,7 +772,7 @@ class Trainer:
                     self.wandb.finish()
 
         if not interrupted and getattr(cfg.policy, "push_to_hub", False):
-            self.push_best_to_hub()
+            self.dist.main_only(self.push_best_to_hub)
         best_dir = self.output_dir / BEST_DIR
         return TrainResult(
             iterations=self.iteration,
@@ -639,7 +781,7 @@ class Trainer:
             best_dir=best_dir if best_dir.exists() else None,
             last_checkpoint=last_checkpoint(self.output_dir),
             interrupted=interrupted,
-            rows=list(self.metrics.rows),
+            rows=list(self.metrics.rows) if self.metrics is not None else [],
         )
 
     def _dims(self) -> tuple[int, int]:
@@ -652,6 +794,10 @@ class Trainer:
         action_dim = _shape(base_features(self.policy)[1]["action"])[-1]
         return int(x.shape[-1]), int(action_dim)
 
+    def _stop_requested(self) -> bool:
+        # Polled every rollout step: a stop seen by any rank stops all of them at the same step.
+        return self.dist.anyone(self.stop.requested, "rollout step")
+
     def _iteration(self, progress: tqdm) -> dict[str, Any]:
         cfg = self.cfg
         assert self.buffer is not None
@@ -659,15 +805,23 @@ class Trainer:
 
         # Rollout: the frozen base proposes, the residual corrects, every env every step.
         if cfg.reset_envs_each_iteration or self.collector.needs_reset:
-            self.collector.reset(seed=cfg.seed + self.iteration * cfg.num_envs)
+            self.collector.reset(seed=self._reset_seed(self.iteration))
         t0 = time.perf_counter()
-        stats = self.collector.collect(self.buffer, should_stop=self.stop, on_step=progress.update)
+        with self.dist.together("rollout"):
+            stats = self.collector.collect(
+                self.buffer,
+                should_stop=self._stop_requested,
+                on_step=lambda n: progress.update(n * self.dist.world_size),
+            )
+        stats = EpisodeStats.merged(self.dist.gather(stats, "episode statistics"))
         rollout_s = time.perf_counter() - t0
 
         # Update: PPO + dynamics loss on the same minibatches.
         t1 = time.perf_counter()
         train_actor = self.iteration >= cfg.ppo.critic_only_iterations
-        update = ppo_update(self.policy, self.buffer, self.opt, cfg, self.generator, train_actor=train_actor)
+        update = ppo_update(
+            self.policy, self.buffer, self.opt, cfg, self.generator, train_actor=train_actor, dist=self.dist
+        )
         update_s = time.perf_counter() - t1
 
         self.iteration += 1
@@ -690,7 +844,8 @@ class Trainer:
         return row
 
     def _log(self, row: dict[str, Any]) -> None:
-        self.metrics.write(row)
+        if self.metrics is not None:
+            self.metrics.write(row)
         if self.wandb is not None:
             self.wandb.log(row, step=row["env_steps"])
 
@@ -733,5 +888,14 @@ def train(
     make_env: EnvFactory | None = None,
     on_iteration_end: Callable[[Trainer, dict[str, Any]], None] | None = None,
 ) -> TrainResult:
-    """Run (or resume) a whole training run."""
-    return Trainer(cfg, make_policy, make_env, on_iteration_end).run()
+    """Run (or resume) a whole training run, in this process or (under a launcher) as one of its ranks."""
+    dist = _join(cfg)
+    try:
+        return Trainer(cfg, make_policy, make_env, on_iteration_end, dist=dist).run()
+    finally:
+        dist.close()
+
+
+def _join(cfg: KORRTrainConfig) -> Distributed:
+    device = getattr(cfg.policy, "device", None) or "cpu"
+    return Distributed.from_environment(device, cfg.distributed_timeout_s)

@@ -13,13 +13,21 @@ Examples::
     lerobot-korr-train --config_path=configs/train/korr_one_leg_low.yaml \\
         --policy.base_policy_path=<repo or dir> --output_dir=outputs/run1 --resume=true
 
+On several processes (one per GPU, or per group of CPU cores), on one machine or many, the same command
+under a torch.distributed launcher; `--num_envs` stays the total::
+
+    torchrun --nproc_per_node 2 $(which lerobot-korr-train) --config_path=... --num_envs=32
+    accelerate launch --multi_gpu --num_processes 8 --num_machines 2 --machine_rank 0 \
+        --main_process_ip 10.0.0.1 $(which lerobot-korr-train) --config_path=... --policy.device=cuda
+
 `--wandb.enable=true` logs to Weights & Biases; `--policy.push_to_hub=true --policy.repo_id=<user/name>`
 uploads the best refined policy at the end (load it with `lerobot-eval --policy.path=<user/name>`).
 Exit status: 0 when the run finished, 130 when it was stopped by Ctrl-C (after saving a checkpoint),
-1 on an error (non-finite loss or observation, mismatched features, unwritable output).
+1 on an error (non-finite loss or observation, mismatched features, unwritable output, a lost process).
 """
 
 import logging
+import os
 import sys
 
 from lerobot.configs import parser
@@ -27,6 +35,7 @@ from lerobot.configs import parser
 import lerobot_korr  # noqa: F401  (registers the `korr` policy and the `furniture` env with draccus)
 from lerobot_korr.rl.checkpoint import CheckpointError
 from lerobot_korr.rl.config import KORRTrainConfig
+from lerobot_korr.rl.distributed import RankFailure
 from lerobot_korr.rl.rollout import NonFiniteError
 from lerobot_korr.rl.trainer import FeatureMismatchError, TrainResult, train
 
@@ -42,11 +51,12 @@ def main() -> int:
     from lerobot.utils.import_utils import register_third_party_plugins
     from lerobot.utils.utils import init_logging
 
-    init_logging()
+    # Under a launcher only rank 0 logs (RANK is in the environment before the process group forms).
+    init_logging(console_level="INFO" if os.environ.get("RANK", "0") == "0" else "WARNING")
     register_third_party_plugins()
     try:
         result = train_cli()
-    except (NonFiniteError, FeatureMismatchError, CheckpointError, FileExistsError) as e:
+    except (NonFiniteError, FeatureMismatchError, CheckpointError, FileExistsError, RankFailure) as e:
         logging.error("%s: %s", type(e).__name__, e)
         return 1
     except ValueError as e:
