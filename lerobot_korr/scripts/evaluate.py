@@ -1,0 +1,179 @@
+"""`lerobot-korr-eval`: the success rate of a policy on fixed seeds, with its 95 % confidence interval.
+
+    lerobot-korr-eval --policy.path=policies/dp_one_leg_low --env.task=one_leg --env.randomness=low \\
+        --seed=100000 --n_episodes=200 --output=results/base_one_leg_low.json
+
+`--policy.path` is a `korr` save (local or Hub) or any LeRobot chunking checkpoint; a plain checkpoint
+is wrapped in a fresh `korr`, whose zero-initialized residual reproduces it exactly, so bases and
+refined policies are measured by the same code. Episode i runs on seed `seed + i`; the deterministic
+residual (its mean) acts. The JSON output holds every episode's outcome, the command, the git
+revision and the machine, so anyone can re-run a number and compare.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shlex
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import draccus
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from lerobot_korr.envs.configs import FurnitureEnvConfig
+
+
+@dataclass
+class PolicyRef:
+    # A korr save or a LeRobot chunking-policy checkpoint: local folder or Hub repo id.
+    path: str = "policies/dp_one_leg_low"
+    device: str = "cpu"
+
+
+@dataclass
+class EvalConfig:
+    policy: PolicyRef = field(default_factory=PolicyRef)
+    env: FurnitureEnvConfig = field(default_factory=FurnitureEnvConfig)
+    # Episode i is reset with seed `seed + i`. Keep evaluation seeds apart from training data
+    # (demonstrations use 1000+) and from the trainer's evaluation seeds.
+    seed: int = 100_000
+    n_episodes: int = 200
+    # Envs stepped together (one batched base inference a step) over `num_workers` processes.
+    num_envs: int = 8
+    num_workers: int = 2
+    # Where to write the JSON record; none prints only.
+    output: Path | None = None
+    torch_num_threads: int = 0
+
+
+def load_policy(path: str, device: str = "cpu") -> Any:
+    """A `KORRPolicy` for `path`: loaded if it is a korr save, else wrapped around the checkpoint."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_korr.policy.configuration_korr import KORRConfig
+    from lerobot_korr.policy.modeling_korr import KORRPolicy
+
+    local = Path(path)
+    if local.exists() and not (local / "config.json").is_file():
+        raise FileNotFoundError(f"{local} holds no config.json: it is not a LeRobot policy checkpoint")
+    config = PreTrainedConfig.from_pretrained(path)
+    if config.type == "korr":
+        policy = KORRPolicy.from_pretrained(path)
+    else:
+        policy = KORRPolicy(KORRConfig(base_policy_path=path, device=device))
+    return policy.to(device).eval()
+
+
+def run_episodes(policy: Any, env_cfg: FurnitureEnvConfig, cfg: EvalConfig) -> dict[str, Any]:
+    """Every episode's outcome on seeds seed..seed+n-1, each env counting its first episode only."""
+    from lerobot_korr.envs import make_vector_env
+    from lerobot_korr.rl.rollout import check_finite_observation, observation_to_batch, policy_step
+    from lerobot_korr.rl.trainer import check_env_spaces
+
+    num_envs = min(cfg.num_envs, cfg.n_episodes)
+    vec_env = make_vector_env(env_cfg, num_envs=num_envs, num_workers=min(cfg.num_workers, num_envs))
+    max_steps = int(vec_env.get_attr("episode_length")[0])
+    successes = np.zeros(cfg.n_episodes, dtype=bool)
+    lengths = np.zeros(cfg.n_episodes, dtype=int)
+    bar = tqdm(total=cfg.n_episodes, desc=f"eval {env_cfg.task}/{env_cfg.randomness}", unit="ep")
+    try:
+        for start in range(0, cfg.n_episodes, num_envs):
+            wanted = min(num_envs, cfg.n_episodes - start)
+            obs, _ = vec_env.reset(seed=cfg.seed + start)
+            if start == 0:
+                check_env_spaces(vec_env, obs, policy)
+            policy.reset()
+            active = np.arange(num_envs) < wanted
+            for step in range(max_steps):
+                batch = observation_to_batch(obs, cfg.policy.device)
+                check_finite_observation(batch, f"evaluation step {step}")
+                with torch.no_grad():
+                    *_, env_action = policy_step(policy, batch, deterministic=True)
+                obs, _, terminated, truncated, info = vec_env.step(env_action)
+                success = np.asarray(info["is_success"], dtype=bool)
+                done = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
+                for env in np.nonzero(active & (done | success))[0]:
+                    successes[start + env] = success[env]
+                    lengths[start + env] = step + 1
+                    bar.update(1)
+                active &= ~(done | success)
+                if done.any():
+                    policy.reset(env_ids=np.nonzero(done)[0].tolist())
+                if not active.any():
+                    break
+            for env in np.nonzero(active)[0]:
+                lengths[start + env] = max_steps
+                bar.update(1)
+            bar.set_postfix(success=f"{successes[: start + wanted].mean():.1%}")
+    finally:
+        bar.close()
+        vec_env.close()
+    return {"successes": successes.tolist(), "lengths": lengths.tolist(), "max_steps": max_steps}
+
+
+def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
+    from lerobot_korr.rl.evaluation import git_revision, machine_description, wilson_interval
+
+    if cfg.n_episodes < 1 or cfg.num_envs < 1:
+        raise ValueError(f"n_episodes and num_envs must be positive, got {cfg.n_episodes} and {cfg.num_envs}")
+    if cfg.torch_num_threads > 0:
+        torch.set_num_threads(cfg.torch_num_threads)
+    policy = load_policy(cfg.policy.path, cfg.policy.device)
+    t0 = time.perf_counter()
+    episodes = run_episodes(policy, cfg.env, cfg)
+    wall = time.perf_counter() - t0
+    n_success = int(sum(episodes["successes"]))
+    low, high = wilson_interval(n_success, cfg.n_episodes)
+    return {
+        "policy": cfg.policy.path,
+        "task": cfg.env.task,
+        "randomness": cfg.env.randomness,
+        "disturbance": cfg.env.disturbance,
+        "success": n_success / cfg.n_episodes,
+        "ci95": [low, high],
+        "successes": n_success,
+        "episodes": cfg.n_episodes,
+        "seeds": [cfg.seed, cfg.seed + cfg.n_episodes - 1],
+        "env_steps": int(sum(episodes["lengths"])),
+        "wall_s": round(wall, 1),
+        "command": shlex.join(["lerobot-korr-eval", *sys.argv[1:]]),
+        "git_revision": git_revision(Path(__file__).parent),
+        "machine": machine_description(),
+        "episode_success": episodes["successes"],
+        "episode_length": episodes["lengths"],
+    }
+
+
+def main() -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    import lerobot_korr  # noqa: F401 - registers the korr policy and the furniture env
+
+    cfg = draccus.parse(config_class=EvalConfig)
+    try:
+        record = evaluate_policy(cfg)
+    except (FileNotFoundError, ValueError) as e:
+        logging.error("%s", e)
+        return 1
+    lo, hi = record["ci95"]
+    print(
+        f"{record['task']}/{record['randomness']} {'w/' if record['disturbance'] else 'w/o'} disturbance: "
+        f"success {record['successes']}/{record['episodes']} = {record['success']:.1%} "
+        f"(95% CI {lo:.1%}-{hi:.1%}), seeds {record['seeds'][0]}-{record['seeds'][1]}"
+    )
+    if cfg.output is not None:
+        cfg.output.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cfg.output.with_name(cfg.output.name + ".tmp")
+        tmp.write_text(json.dumps(record, indent=1))
+        tmp.replace(cfg.output)
+        print(f"record: {cfg.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
