@@ -33,6 +33,25 @@ fi
 echo "Installing lerobot-korr and its dependencies (torch is ~3 GB on a fresh machine)..."
 .venv/bin/python -m pip install --quiet -e '.[test]'
 
+# LeRobot decodes dataset videos with torchcodec, which loads FFmpeg's shared libraries (4 to 8) on
+# import; without them every LeRobot command prints a long traceback before falling back to PyAV.
+torchcodec_loads() { .venv/bin/python -c 'import torchcodec' >/dev/null 2>&1; }
+if ! torchcodec_loads; then
+  if [ "$(id -u)" -eq 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "Installing FFmpeg's shared libraries for torchcodec (apt-get install ffmpeg)..."
+    apt_log=$(mktemp)
+    if ! { apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+      apt-get install -y -qq --no-install-recommends ffmpeg; } >"$apt_log" 2>&1; then
+      cat "$apt_log" >&2
+    fi
+    rm -f "$apt_log"
+  fi
+  if ! torchcodec_loads; then
+    echo "note: torchcodec finds no FFmpeg 4-8 shared libraries, so LeRobot commands print a traceback" \
+      "and decode videos with PyAV; install FFmpeg (e.g. 'sudo apt-get install ffmpeg') to fix it" >&2
+  fi
+fi
+
 if [ "${KORR_SKIP_DEMO:-0}" != "1" ]; then
   export MUJOCO_GL="${MUJOCO_GL:-egl}"
   .venv/bin/lerobot-korr-collect --task=one_leg --randomness=low --num_episodes=20 \
