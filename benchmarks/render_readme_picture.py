@@ -14,7 +14,7 @@ from lerobot_korr.envs.furniture_env import FurnitureEnv
 
 
 def main(out: str) -> None:
-    env = FurnitureEnv(randomness="med")
+    env = FurnitureEnv(randomness="med", render_quality="pretty")
     env.reset(seed=3)
     expert = make_expert(env)
     expert.reset()

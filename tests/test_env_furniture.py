@@ -115,6 +115,26 @@ def test_unknown_task_and_level_list_valid_ones():
         FurnitureEnv(randomness="extreme")
 
 
+def test_render_quality_reaches_the_compiled_model_and_the_picture():
+    frames = {}
+    for quality, shadowsize, offsamples in (("fast", 0, 0), ("pretty", 1024, 4)):
+        env = FurnitureEnv(obs_type="pixels_state", render_quality=quality)
+        assert env.world.model.vis.quality.shadowsize == shadowsize
+        assert env.world.model.vis.quality.offsamples == offsamples
+        obs, _ = env.reset(seed=0)
+        frames[quality] = obs["pixels"].astype(np.float64)
+        np.testing.assert_array_equal(env.render(), obs["pixels"])
+        env.close()
+    assert frames["fast"].std() > 5 and frames["pretty"].std() > 5
+    # Same scene and camera; the shadows under the arm and the parts make the difference.
+    assert np.abs(frames["fast"] - frames["pretty"]).mean() > 1.0
+
+
+def test_unknown_render_quality_lists_valid_ones():
+    with pytest.raises(ValueError, match="Unknown render_quality 'ugly'; valid: fast, pretty"):
+        FurnitureEnv(render_quality="ugly")
+
+
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_action_is_refused_and_state_untouched(bad):
     env = FurnitureEnv()

@@ -57,6 +57,27 @@ def test_config_refuses_unknown_names():
         FurnitureEnvConfig(task="chair")
     with pytest.raises(ValueError, match="valid levels"):
         FurnitureEnvConfig(randomness="extreme")
+    with pytest.raises(ValueError, match="Unknown render_quality 'nice'; valid: fast, pretty"):
+        FurnitureEnvConfig(render_quality="nice")
+
+
+@pytest.mark.parametrize(("flag", "shadowsize"), [([], 0), (["--env.render_quality=pretty"], 1024)])
+def test_render_quality_flag_reaches_every_env_of_make_env(flag, shadowsize):
+    cfg = draccus.parse(_EnvOnly, args=["--env.type=furniture", "--env.task=reach", *flag]).env
+    for vec in (make_env(cfg, n_envs=1)["furniture"][0], make_vector_env(cfg, num_envs=2, num_workers=0)):
+        assert [world.model.vis.quality.shadowsize for world in vec.get_attr("world")] == [shadowsize] * (
+            vec.num_envs
+        )
+        vec.close()
+
+
+def test_collect_refuses_an_unknown_render_quality_before_writing(tmp_path):
+    cfg = CollectConfig(
+        task="reach", num_episodes=1, root=str(tmp_path / "ds"), images=True, render_quality="hd"
+    )
+    with pytest.raises(ValueError, match="Unknown render_quality 'hd'"):
+        collect(cfg)
+    assert not (tmp_path / "ds").exists()
 
 
 def test_lerobot_make_env_builds_a_working_vector_env():

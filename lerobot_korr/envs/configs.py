@@ -12,6 +12,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGE, OBS_STATE
 from lerobot_korr.envs.furniture_env import ACTION_DIM, AGENT_POS_DIM, OBS_TYPES
 from lerobot_korr.envs.randomness import LEVELS
 from lerobot_korr.envs.tasks import TASKS
+from lerobot_korr.envs.world import check_render_quality
 
 GYM_ID = "lerobot_korr/Furniture-v0"
 
@@ -32,6 +33,9 @@ class FurnitureEnvConfig(EnvConfig):
     # "state" (agent_pos + environment_state) or "pixels_state" (adds a camera image).
     obs_type: str = "state"
     render_mode: str = "rgb_array"
+    # Camera image quality, for `pixels` and for the videos `lerobot-eval` records: "fast" (no shadows or
+    # anti-aliasing; about 14x cheaper a frame when OpenGL runs on the CPU) or "pretty".
+    render_quality: str = "fast"
     observation_width: int = 128
     observation_height: int = 128
     # Processes that step the envs of `create_envs(use_async_envs=True)`, the calling process included
@@ -58,6 +62,7 @@ class FurnitureEnvConfig(EnvConfig):
             )
         if self.obs_type not in OBS_TYPES:
             raise ValueError(f"Unknown obs_type {self.obs_type!r}; valid: {', '.join(OBS_TYPES)}")
+        check_render_quality(self.render_quality)
         n_state = 7 * len(TASKS[self.task].state_bodies)
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,))
         self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(n_state,))
@@ -85,6 +90,7 @@ class FurnitureEnvConfig(EnvConfig):
             "render_mode": self.render_mode,
             "observation_width": self.observation_width,
             "observation_height": self.observation_height,
+            "render_quality": self.render_quality,
         }
 
     def create_envs(

@@ -12,6 +12,9 @@ Observation (dict):
   one_leg: tabletop, leg0, leg1, leg2, leg3, fixture (42).
 - `pixels` (H, W, 3 uint8), only with `obs_type="pixels_state"`.
 
+`render_quality` applies to `pixels` and `render()` alike: "fast" (default: no shadows or anti-aliasing,
+about 14x cheaper when OpenGL runs on the CPU) or "pretty" (shadows, 4x multisampling).
+
 `info["is_success"]` is set on every step; reward is sparse (1.0 on success, which also terminates).
 """
 
@@ -29,7 +32,7 @@ from lerobot_korr.envs.controller import DifferentialIK
 from lerobot_korr.envs.randomness import get_level, random_force_torque
 from lerobot_korr.envs.rotations import matrix_from_rot6d, rot6d_from_matrix
 from lerobot_korr.envs.tasks import make_task
-from lerobot_korr.envs.world import TIMESTEP, World
+from lerobot_korr.envs.world import TIMESTEP, World, check_render_quality
 
 CONTROL_HZ = 10
 N_SUBSTEPS = round(1.0 / (CONTROL_HZ * TIMESTEP))
@@ -54,7 +57,9 @@ class FurnitureEnv(gym.Env):
         observation_height: int = 128,
         episode_length: int | None = None,
         camera: str = "front",
+        render_quality: str = "fast",
     ):
+        check_render_quality(render_quality)
         if obs_type not in OBS_TYPES:
             raise ValueError(f"Unknown obs_type {obs_type!r}; valid: {', '.join(OBS_TYPES)}")
         if render_mode not in (None, "rgb_array"):
@@ -75,7 +80,10 @@ class FurnitureEnv(gym.Env):
         self.task = task
         self.task_description = self.furniture_task.description
 
-        self.world = World(self.furniture_task.pieces(), observation_width, observation_height)
+        self.render_quality = render_quality
+        self.world = World(
+            self.furniture_task.pieces(), observation_width, observation_height, render_quality
+        )
         self.furniture_task.bind(self.world)
         self.ik = DifferentialIK()
         self._renderer: mujoco.Renderer | None = None

@@ -41,7 +41,29 @@ class PieceXML:
     defaults: str = ""
 
 
-def world_xml(pieces: PieceXML, render_width: int = 128, render_height: int = 128) -> str:
+# Render quality: `<visual><quality>` attributes. MuJoCo's shadow pass and 4x multisampling dominate the
+# cost of a frame when OpenGL runs on the CPU (EGL on Mesa's llvmpipe): "pretty" keeps them (the
+# README's picture, videos for people), "fast" drops both and renders a 128x128 frame about 14x faster
+# (`benchmarks/bench_render.py`, `results/bench_render_2core.txt`).
+RENDER_QUALITIES = {
+    "fast": 'shadowsize="0" offsamples="0"',
+    "pretty": 'shadowsize="1024" offsamples="4"',
+}
+
+
+def check_render_quality(render_quality: str) -> str:
+    if render_quality not in RENDER_QUALITIES:
+        raise ValueError(
+            f"Unknown render_quality {render_quality!r}; valid: {', '.join(RENDER_QUALITIES)} "
+            "(fast: no shadows or anti-aliasing, for CPUs; pretty: shadows and 4x multisampling)"
+        )
+    return render_quality
+
+
+def world_xml(
+    pieces: PieceXML, render_width: int = 128, render_height: int = 128, render_quality: str = "fast"
+) -> str:
+    quality = RENDER_QUALITIES[check_render_quality(render_quality)]
     return f"""
 <mujoco model="furniture_world">
   <compiler angle="radian" autolimits="true"/>
@@ -52,7 +74,7 @@ def world_xml(pieces: PieceXML, render_width: int = 128, render_height: int = 12
   <size memory="2M"/>
   <visual>
     <global offwidth="{max(render_width, 640)}" offheight="{max(render_height, 480)}"/>
-    <quality shadowsize="1024"/>
+    <quality {quality}/>
   </visual>
   <default>
     <default class="robot">
@@ -115,8 +137,16 @@ def world_xml(pieces: PieceXML, render_width: int = 128, render_height: int = 12
 class World:
     """A compiled world: the MuJoCo model and data, with the arm's addresses looked up once."""
 
-    def __init__(self, pieces: PieceXML, render_width: int = 128, render_height: int = 128):
-        self.model = mujoco.MjModel.from_xml_string(world_xml(pieces, render_width, render_height))
+    def __init__(
+        self,
+        pieces: PieceXML,
+        render_width: int = 128,
+        render_height: int = 128,
+        render_quality: str = "fast",
+    ):
+        self.model = mujoco.MjModel.from_xml_string(
+            world_xml(pieces, render_width, render_height, render_quality)
+        )
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.arm_qpos_adr = np.array([m.jnt_qposadr[m.joint(n).id] for n in franka.JOINT_NAMES])

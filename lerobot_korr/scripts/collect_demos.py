@@ -50,10 +50,13 @@ class CollectConfig:
     overwrite: bool = False
     # Keep failed episodes too (by default they are dropped and counted).
     keep_failed: bool = False
-    # Also record the front camera as `observation.image` (slow on CPU: ~10-50 ms a frame).
+    # Also record the front camera as `observation.image`.
     images: bool = False
     image_width: int = 128
     image_height: int = 128
+    # "fast" (no shadows or anti-aliasing: a few ms a 128x128 frame on a CPU) or "pretty" (about 14x slower
+    # there). Policies should see images of the quality they will be evaluated with.
+    render_quality: str = "fast"
     # Parallel worker processes; default: all cores.
     num_workers: int | None = None
 
@@ -85,6 +88,7 @@ def _env_kwargs(cfg: CollectConfig) -> dict:
         "obs_type": "pixels_state" if cfg.images else "state",
         "observation_width": cfg.image_width,
         "observation_height": cfg.image_height,
+        "render_quality": cfg.render_quality,
     }
 
 
