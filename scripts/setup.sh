@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Create .venv with Python >= 3.12, install lerobot-korr (LeRobot 0.6.1, torch, MuJoCo) with its test
-# tools, then run the main job: collect scripted-expert demonstrations on one_leg/low and write them
-# as a LeRobot dataset. KORR_SKIP_DEMO=1 installs only (CI). PYTHON=/path/to/python3.12 picks the
-# interpreter.
+# tools and FFmpeg's shared libraries, then run the main job (`lerobot-korr-quickstart`): refine the
+# committed diffusion base (policies/dp_one_leg_low) with KORR on one_leg/low for a short budget and
+# compare both on the same seeds. KORR_SKIP_DEMO=1 installs only (CI). PYTHON=/path/to/python3.12 picks
+# the interpreter.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -54,6 +55,5 @@ fi
 
 if [ "${KORR_SKIP_DEMO:-0}" != "1" ]; then
   export MUJOCO_GL="${MUJOCO_GL:-egl}"
-  .venv/bin/lerobot-korr-collect --task=one_leg --randomness=low --num_episodes=20 \
-    --repo_id=local/furniture_one_leg_low --root=outputs/datasets/furniture_one_leg_low --overwrite=true
+  .venv/bin/lerobot-korr-quickstart
 fi
