@@ -1,13 +1,12 @@
 """Per-step `select_action` latency of a `korr` policy against its base policy alone, in one run.
 
 Both go through their full LeRobot inference path (pre-processor -> select_action -> post-processor), with
-the same observations, batch 1 and batch 16 by default. The per-step cost is amortized over whole chunks
-(each timed sample is one full chunk: one base inference plus n_action_steps - 1 queue pops), and base and
-korr chunks alternate so that load from other processes hits both alike. Three estimates are printed:
-the median and the minimum over chunks of the amortized per-step cost of each, and "per-step added": the
-difference of the median queue-pop steps (korr's extra work is the same on every step and its chunk
-inference is the base's own call), relative to the base's amortized cost. The target is checked on the
-last, which is the least disturbed by other load: korr adds at most 10% to the base's per-step cost.
+the same observations, batch 1 and batch 16 by default. Each timed sample is one full chunk (one base
+inference plus n_action_steps - 1 queue pops), and base and korr chunks alternate so that load from other
+processes hits both alike. The headline is the measured amortized per-step time of each, side by side:
+the median over chunks of (chunk time / n_action_steps), and korr's overhead as the ratio of the two
+medians; the minimum over chunks and the median queue-pop step of each are printed below it. The target
+is checked on the headline: korr adds at most 10% to the base's amortized per-step time.
 
     python benchmarks/bench_policy.py                       # a paper-sized diffusion base (Table 5)
     python benchmarks/bench_policy.py --base-path outputs/dp/pretrained_model --batch-sizes 1 16
@@ -71,7 +70,7 @@ def main(argv: list[str] | None = None) -> dict:
         "--base-path", type=str, default=None, help="a LeRobot diffusion checkpoint directory"
     )
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 16])
-    parser.add_argument("--chunks", type=int, default=6, help="timed chunks per policy (interleaved)")
+    parser.add_argument("--chunks", type=int, default=12, help="timed chunks per policy (interleaved)")
     parser.add_argument("--warmup-chunks", type=int, default=1, help="untimed chunks per batch size")
     parser.add_argument("--num-inference-steps", type=int, default=16, help="for the built base")
     parser.add_argument("--dynamics", default="koopman", choices=["koopman", "none", "mlp"])
@@ -142,8 +141,8 @@ def main(argv: list[str] | None = None) -> dict:
             f"device={args.device}, threads={torch.get_num_threads()}; {args.chunks} chunks each, interleaved"
         )
         print(
-            f"{'batch':>5} | {'estimate':>14} | {'base ms/step':>12} | {'korr ms/step':>12} | "
-            f"{'added ms':>8} | {'overhead':>8}"
+            f"{'batch':>5} | {'per step':>19} | {'base ms':>8} | {'korr ms':>8} | {'added ms':>8} | "
+            f"{'overhead':>8}"
         )
         n_exec = int(base_cfg.n_action_steps)
         # Warm both paths up at every batch size first (allocator, kernel selection, first-call costs).
@@ -168,39 +167,43 @@ def main(argv: list[str] | None = None) -> dict:
             korr_amortized = [sum(c) / n_exec for c in korr_chunks]
             base_pops = [t for c in base_chunks for t in c[1:]]
             korr_pops = [t for c in korr_chunks for t in c[1:]]
-            row: dict = {}
-            for name, reduce in (("chunk median", statistics.median), ("chunk min", min)):
-                base_ms, korr_ms = 1000 * reduce(base_amortized), 1000 * reduce(korr_amortized)
-                row[name] = {
-                    "base_ms_per_step": base_ms,
-                    "korr_ms_per_step": korr_ms,
-                    "added_ms_per_step": korr_ms - base_ms,
-                    "overhead_fraction": (korr_ms - base_ms) / base_ms,
-                }
-            # korr's extra work (state vector, dynamics, actor, unnormalize) is the same on every step, and
-            # its chunk inference is the base's own call, so the added cost is best measured on the short
-            # queue-pop steps (many samples, little noise) and related to the base's amortized cost.
-            base_ms = 1000 * min(base_amortized)
-            added_ms = (
-                1000 * (statistics.median(korr_pops) - statistics.median(base_pops)) if base_pops else 0.0
-            )
-            row["per-step added"] = {
-                "base_ms_per_step": base_ms,
-                "korr_ms_per_step": base_ms + added_ms,
-                "added_ms_per_step": added_ms,
-                "overhead_fraction": added_ms / base_ms,
-                "base_pop_ms_median": 1000 * statistics.median(base_pops) if base_pops else None,
-                "korr_pop_ms_median": 1000 * statistics.median(korr_pops) if korr_pops else None,
+            statistics_rows = {
+                "amortized, median": (statistics.median(base_amortized), statistics.median(korr_amortized)),
+                "amortized, min": (min(base_amortized), min(korr_amortized)),
             }
-            row["meets_10pct_target"] = row["per-step added"]["overhead_fraction"] <= 0.10
-            results["batches"][str(batch)] = row
-            for name in ("chunk median", "chunk min", "per-step added"):
-                r = row[name]
-                print(
-                    f"{batch:>5} | {name:>14} | {r['base_ms_per_step']:>12.3f} | "
-                    f"{r['korr_ms_per_step']:>12.3f} | "
-                    f"{r['added_ms_per_step']:>8.3f} | {100 * r['overhead_fraction']:>7.1f}%"
+            if base_pops:
+                # The steps between chunk inferences: korr's own per-step work (state vector, dynamics,
+                # actor, unnormalize) on top of the base's queue pop.
+                statistics_rows["queue pop, median"] = (
+                    statistics.median(base_pops),
+                    statistics.median(korr_pops),
                 )
+            row: dict = {}
+            for name, (base_s, korr_s) in statistics_rows.items():
+                row[name] = {
+                    "base_ms_per_step": 1000 * base_s,
+                    "korr_ms_per_step": 1000 * korr_s,
+                    "added_ms_per_step": 1000 * (korr_s - base_s),
+                    # A pop alone is no per-step cost of the base, so no overhead is made of it.
+                    "overhead_fraction": None if name.startswith("queue") else korr_s / base_s - 1.0,
+                }
+            row["meets_10pct_target"] = row["amortized, median"]["overhead_fraction"] <= 0.10
+            results["batches"][str(batch)] = row
+            for name in statistics_rows:
+                r = row[name]
+                overhead = "" if r["overhead_fraction"] is None else f"{100 * r['overhead_fraction']:>7.1f}%"
+                print(
+                    f"{batch:>5} | {name:>19} | {r['base_ms_per_step']:>8.3f} | "
+                    f"{r['korr_ms_per_step']:>8.3f} | {r['added_ms_per_step']:>8.3f} | {overhead:>8}"
+                )
+        for batch, row in results["batches"].items():
+            r = row["amortized, median"]
+            verdict = "met" if row["meets_10pct_target"] else "NOT met"
+            print(
+                f"batch {batch}: korr {r['korr_ms_per_step']:.2f} ms per step against its base's "
+                f"{r['base_ms_per_step']:.2f} ms ({100 * r['overhead_fraction']:+.1f}%; "
+                f"target <= +10%: {verdict})"
+            )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2))
