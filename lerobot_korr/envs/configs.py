@@ -34,7 +34,7 @@ class FurnitureEnvConfig(EnvConfig):
     obs_type: str = "state"
     render_mode: str = "rgb_array"
     # Camera image quality, for `pixels` and for the videos `lerobot-eval` records: "fast" (no shadows or
-    # anti-aliasing; about 14x cheaper a frame when OpenGL runs on the CPU) or "pretty".
+    # anti-aliasing; 12x cheaper a frame when OpenGL runs on the CPU) or "pretty".
     render_quality: str = "fast"
     observation_width: int = 128
     observation_height: int = 128

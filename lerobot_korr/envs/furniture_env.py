@@ -13,7 +13,7 @@ Observation (dict):
 - `pixels` (H, W, 3 uint8), only with `obs_type="pixels_state"`.
 
 `render_quality` applies to `pixels` and `render()` alike: "fast" (default: no shadows or anti-aliasing,
-about 14x cheaper when OpenGL runs on the CPU) or "pretty" (shadows, 4x multisampling).
+12x cheaper when OpenGL runs on the CPU) or "pretty" (shadows, 4x multisampling).
 
 `info["is_success"]` is set on every step; reward is sparse (1.0 on success, which also terminates).
 """

@@ -43,7 +43,7 @@ class PieceXML:
 
 # Render quality: `<visual><quality>` attributes. MuJoCo's shadow pass and 4x multisampling dominate the
 # cost of a frame when OpenGL runs on the CPU (EGL on Mesa's llvmpipe): "pretty" keeps them (the
-# README's picture, videos for people), "fast" drops both and renders a 128x128 frame about 14x faster
+# README's picture, videos for people), "fast" drops both and renders a 128x128 frame 12x faster
 # (`benchmarks/bench_render.py`, `results/bench_render_2core.txt`).
 RENDER_QUALITIES = {
     "fast": 'shadowsize="0" offsamples="0"',

@@ -54,8 +54,8 @@ class CollectConfig:
     images: bool = False
     image_width: int = 128
     image_height: int = 128
-    # "fast" (no shadows or anti-aliasing: a few ms a 128x128 frame on a CPU) or "pretty" (about 14x slower
-    # there). Policies should see images of the quality they will be evaluated with.
+    # "fast" (no shadows or anti-aliasing) or "pretty" (12x the cost a frame when OpenGL runs on the CPU,
+    # results/bench_render_2core.txt). A policy should see images of the quality it is evaluated with.
     render_quality: str = "fast"
     # Parallel worker processes; default: all cores.
     num_workers: int | None = None
