@@ -1,7 +1,9 @@
 """`lerobot-korr-quickstart`, the README's main job: the budget and evaluation plan it gives the trainer, a
-whole run end to end with a tiny random base on `reach`, continuing it, and a missing base."""
+whole run end to end with a tiny random base on `reach` (the command line), continuing it, and a missing
+base."""
 
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -10,12 +12,12 @@ from pathlib import Path
 import pytest
 from rl_fixtures import make_tiny_base
 
-from lerobot_korr.scripts.quickstart import QuickstartConfig, QuickstartError, train_config
+from lerobot_korr.scripts.quickstart import QuickstartConfig, QuickstartError, quickstart, train_config
 
 REPO = Path(__file__).resolve().parents[1]
 
 TINY_REACH = """
-env: {type: furniture, task: reach, randomness: low}
+env: {type: furniture, task: reach, randomness: low, episode_length: 10}
 policy:
   type: korr
   device: cpu
@@ -59,6 +61,11 @@ def test_budget_becomes_whole_iterations_with_spaced_clean_evaluations(tmp_path,
     assert train_cfg.policy.base_policy_path == str(base_dir) and not train_cfg.resume
     assert train_cfg.output_dir == tmp_path / "qs" / "train"
     assert full_env_steps == 500 * 16 * 700
+    # Overrides of the file, 0 workers (envs in the trainer process) included.
+    overridden, *_ = train_config(
+        QuickstartConfig(**{**cfg.__dict__, "num_envs": 8, "num_workers": 0}), base_dir
+    )
+    assert (overridden.num_envs, overridden.num_workers, overridden.num_iterations) == (8, 0, 27)
 
     (tmp_path / "qs" / "train").mkdir(parents=True)
     (tmp_path / "qs" / "train" / "stray.txt").write_text("not a run")
@@ -66,7 +73,7 @@ def test_budget_becomes_whole_iterations_with_spaced_clean_evaluations(tmp_path,
         train_config(cfg, base_dir)
 
 
-def test_quickstart_end_to_end_then_continued(tmp_path, base_dir):
+def test_quickstart_end_to_end_then_continued(tmp_path, base_dir, caplog):
     config = tmp_path / "tiny_reach.yaml"
     config.write_text(TINY_REACH)
     out = tmp_path / "qs"
@@ -101,18 +108,30 @@ def test_quickstart_end_to_end_then_continued(tmp_path, base_dir):
     assert f"lerobot-korr-train --config_path={config}" in printed
     assert "Traceback" not in done.stderr
 
-    # Run again with a larger budget: it continues the same training run from its last checkpoint.
-    more = _run(*args[:2], "--env_steps=60", *args[3:])
-    assert more.returncode == 0, more.stderr[-3000:]
-    assert "Continuing the training run" in more.stderr
+    # Again with a larger budget (in-process, to skip a second start-up): it continues the same training
+    # run from its last checkpoint.
+    caplog.set_level(logging.INFO)
+    cfg = QuickstartConfig(
+        base_policy_path=str(base_dir),
+        train_config=str(config),
+        env_steps=60,
+        eval_episodes=3,
+        eval_num_envs=2,
+        output_dir=str(out),
+    )
+    more = quickstart(cfg)
+    assert "Continuing the training run" in caplog.text
     assert [json.loads(line)["iteration"] for line in (out / "train" / "metrics.jsonl").open()] == [1, 2, 3]
-    assert json.loads((out / "quickstart.json").read_text())["training"]["env_steps"] == 60
+    assert more["training"]["env_steps"] == 60 and more["base"] == summary["base"]
+    assert json.loads((out / "quickstart.json").read_text()) == more
 
 
 def test_missing_base_is_refused_naming_the_path(tmp_path):
     missing = tmp_path / "policies" / "dp_one_leg_low"
-    out = _run(f"--base_policy_path={missing}", f"--output_dir={tmp_path / 'qs'}")
-    assert out.returncode == 1
-    assert f"No base policy at {missing}" in out.stderr and "--base_policy_path" in out.stderr
-    assert "Traceback" not in out.stderr
+    cfg = QuickstartConfig(base_policy_path=str(missing), output_dir=str(tmp_path / "qs"))
+    with pytest.raises(QuickstartError, match=f"No base policy at {missing}: .* pass --base_policy_path="):
+        quickstart(cfg)
     assert not (tmp_path / "qs").exists()
+    missing.mkdir(parents=True)
+    with pytest.raises(QuickstartError, match="is not a LeRobot checkpoint directory"):
+        quickstart(cfg)

@@ -101,7 +101,11 @@ def train_config(cfg: QuickstartConfig, base: Path) -> tuple[Any, Path, int]:
         raise QuickstartError(f"No train config at {path}; pass --train_config=<lerobot-korr-train yaml>")
     run_dir = Path(cfg.output_dir) / TRAIN_DIR
     args = [f"--policy.base_policy_path={base}", f"--output_dir={run_dir}"]
-    args += [f"--{name}={getattr(cfg, name)}" for name in ("num_envs", "num_workers") if getattr(cfg, name)]
+    args += [
+        f"--{name}={getattr(cfg, name)}"
+        for name in ("num_envs", "num_workers")
+        if getattr(cfg, name) is not None
+    ]
     train_cfg = draccus.parse(KORRTrainConfig, config_path=str(path), args=args)
     steps = train_cfg.steps_per_iteration or env_episode_length(train_cfg.env)
     if steps is None:
