@@ -50,10 +50,13 @@ class CollectConfig:
     overwrite: bool = False
     # Keep failed episodes too (by default they are dropped and counted).
     keep_failed: bool = False
-    # Also record the front camera as `observation.image` (slow on CPU: ~10-50 ms a frame).
+    # Also record the front camera as `observation.image`.
     images: bool = False
     image_width: int = 128
     image_height: int = 128
+    # "fast" (no shadows or anti-aliasing) or "pretty" (12x the cost a frame when OpenGL runs on the CPU,
+    # results/bench_render_2core.txt). A policy should see images of the quality it is evaluated with.
+    render_quality: str = "fast"
     # Parallel worker processes; default: all cores.
     num_workers: int | None = None
 
@@ -85,6 +88,7 @@ def _env_kwargs(cfg: CollectConfig) -> dict:
         "obs_type": "pixels_state" if cfg.images else "state",
         "observation_width": cfg.image_width,
         "observation_height": cfg.image_height,
+        "render_quality": cfg.render_quality,
     }
 
 
