@@ -11,10 +11,10 @@
 Target: whole-loop throughput >= 50% of env-only throughput.
 
 With `--processes 1 2` it instead runs the loop (rollout + PPO update, as the trainer does them) over 1
-and then 2 trainer processes (gloo on 127.0.0.1, as torchrun starts them), `--num-envs` split between
-them and the cores too (`--num-workers` env processes in all), and prints for each: whole-loop env
-steps/s, its rate per core, the update's all-reduce time as a share of the update and the per-step
-synchronization (the stop poll) as a share of the rollout.
+and then 2 trainer processes (gloo on 127.0.0.1, as torchrun starts them). `--num-envs`, the
+`--num-workers` env processes and the cores' torch threads are split between the processes. For each
+count it prints the whole-loop env steps/s, its rate per core, the update's all-reduce time as a share
+of the update and the per-step synchronization (the stop poll) as a share of the rollout.
 
     python benchmarks/bench_train.py                              # a small diffusion base, one_leg low
     python benchmarks/bench_train.py --base-size paper            # the paper's U-Net (256, 512, 1024)
@@ -82,9 +82,10 @@ def run_rank(args: argparse.Namespace) -> None:
     from lerobot_korr.rl.rollout import RolloutCollector
     from lerobot_korr.rl.trainer import make_optimizers, ppo_update
 
-    if args.torch_threads is not None:
-        torch.set_num_threads(args.torch_threads)
     dist = Distributed.from_environment(args.device, timeout_s=600)
+    # Each rank gets its group of cores: for inference (the env workers wait meanwhile) and for stepping.
+    cores = os.cpu_count() or 1
+    torch.set_num_threads(args.torch_threads or max(1, cores // dist.world_size))
     first, n = dist.env_slice(args.num_envs)
     torch.manual_seed(0)
     env_cfg = FurnitureEnvConfig(task=args.task, randomness=args.randomness)
