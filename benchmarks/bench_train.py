@@ -151,9 +151,27 @@ def run_rank(args: argparse.Namespace) -> None:
             rows.append(iteration(args.steps))
     finally:
         vec.close()
+    # The collectives alone, back to back (no compute between them, so no waiting for a slower rank): what
+    # the transfer costs, as opposed to the wall time in the loop's collectives above.
+    params = [*opt.actor_params, *opt.critic_params]
+    floats = sum(p.numel() for p in params)
+    # What `sum_gradients` sends per minibatch (7 loss terms, a flag per parameter, the gradients) and the
+    # minibatch statistics before it.
+    gradient_buffer = torch.zeros(7 + len(params) + floats)
+    stats_buffer = torch.zeros(4, dtype=torch.float64)
+    alone = {}
+    for name, run_once in (
+        ("gradient_allreduce_ms", lambda: dist.all_sum(gradient_buffer)),
+        ("stats_allreduce_ms", lambda: dist.all_sum(stats_buffer)),
+        ("control_exchange_ms", lambda: dist.anyone(False, "timing")),
+    ):
+        dist.anyone(False, "line up")
+        t0 = time.perf_counter()
+        for _ in range(50):
+            run_once()
+        alone[name] = 1000 * (time.perf_counter() - t0) / 50
     if dist.is_main:
-        floats = sum(p.numel() for p in [*opt.actor_params, *opt.critic_params])
-        Path(args.worker_out).write_text(json.dumps({"rows": rows, "gradient_floats": floats}))
+        Path(args.worker_out).write_text(json.dumps({"rows": rows, "gradient_floats": floats, **alone}))
     dist.close()
 
 
@@ -197,6 +215,7 @@ def measure_processes(args: argparse.Namespace) -> None:
                     "allreduce_share_of_update": total["allreduce_s"] / total["update_s"],
                     "allreduce_calls_per_update": total["allreduce_calls"] / len(rows),
                     "gradient_floats": measured["gradient_floats"],
+                    **{k: v for k, v in measured.items() if k.endswith("_ms")},
                     "rollout_sync_share_of_rollout": total["rollout_sync_s"] / total["rollout_s"],
                 }
             )
@@ -220,6 +239,15 @@ def measure_processes(args: argparse.Namespace) -> None:
         print(
             f"all-reduces per update: {r['allreduce_calls_per_update']:.0f} (2 per minibatch + 1), the "
             f"gradient one of {r['gradient_floats']} floats ({4 * r['gradient_floats'] / 1e6:.2f} MB)"
+        )
+        minibatches = (r["allreduce_calls_per_update"] - 1) / 2
+        transfer_s = minibatches * (r["gradient_allreduce_ms"] + r["stats_allreduce_ms"]) / 1000
+        print(
+            f"back to back, {r['processes']} processes: gradient all-reduce "
+            f"{r['gradient_allreduce_ms']:.2f} ms, statistics all-reduce {r['stats_allreduce_ms']:.3f} ms, "
+            f"control exchange (per rollout step) {r['control_exchange_ms']:.3f} ms; the update's transfers "
+            f"alone: {transfer_s:.3f} s per "
+            f"iteration = {100 * transfer_s / r['update_s_per_iteration']:.1f}% of its update"
         )
     if len(results) > 1:
         print(
