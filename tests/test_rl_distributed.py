@@ -301,3 +301,42 @@ def last_checkpoint_is_loadable(run: Path) -> bool:
 
     state, meta = load_training_state(last_checkpoint(run) / "training_state")
     return meta["world_size"] == 2 and len(state["rank_rng"]) == 1
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_every_rank_at_the_same_step_and_the_run_resumes(tmp_path, base_dir):
+    run = tmp_path / "run"
+    # Its own process group, like a terminal's foreground job: Ctrl-C reaches the launcher and every rank
+    # (which then also get the launcher's forwarded SIGINT).
+    launcher = subprocess.Popen(
+        [*_accelerate_launch(_free_port()), *_train_args(base_dir, run, "--num_iterations=40")],
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    deadline = time.time() + 240
+    while not (run / "checkpoints" / "000001").exists():
+        assert launcher.poll() is None and time.time() < deadline, "no first checkpoint"
+        time.sleep(0.02)
+    os.killpg(launcher.pid, signal.SIGINT)
+    _, stderr = launcher.communicate(timeout=120)
+    assert launcher.returncode == 130, stderr[-4000:]
+    assert "RankFailure" not in stderr and "Traceback" not in stderr, stderr[-4000:]
+    stopped_at = int(os.readlink(run / "checkpoints" / "last"))
+    assert 1 <= stopped_at < 40
+    assert [r["iteration"] for r in _rows(run)][-1] >= stopped_at
+
+    resumed = subprocess.run(
+        [
+            *_torchrun(_free_port()),
+            *_train_args(base_dir, run, f"--num_iterations={stopped_at + 1}", "--resume=true"),
+        ],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert resumed.returncode == 0, resumed.stderr[-4000:]
+    assert [r["iteration"] for r in _rows(run)] == list(range(stopped_at + 2))
