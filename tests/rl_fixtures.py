@@ -300,3 +300,36 @@ def shift_base_actions(base_dir: Path, out_dir: Path, offset: list[float]) -> Pa
             stats[key] = stats[key] + shift
     save_file(stats, files[0])
     return out_dir
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (for a test's process group)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_checkpoint(run_dir: Path, procs: list, name: str = "000001", timeout: float = 240) -> None:
+    """Wait until training run `run_dir` has written checkpoint `name`, failing if a process exits first."""
+    import time
+
+    deadline = time.time() + timeout
+    while not (Path(run_dir) / "checkpoints" / name).exists():
+        assert all(p.poll() is None for p in procs), f"a process exited before checkpoint {name}"
+        assert time.time() < deadline, f"no checkpoint {name} after {timeout} s"
+        time.sleep(0.02)
+
+
+def tiny_policy_args(base_dir: Path) -> list[str]:
+    """`lerobot-korr-train` arguments for a small `korr` policy on CPU around the base in `base_dir`."""
+    return [
+        "--policy.type=korr",
+        f"--policy.base_policy_path={base_dir}",
+        "--policy.device=cpu",
+        "--policy.obs_lift_dim=16",
+        "--policy.lift_hidden_dims=[32]",
+        "--policy.actor_hidden_size=32",
+        "--policy.critic_hidden_size=32",
+    ]

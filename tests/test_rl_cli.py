@@ -7,12 +7,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import draccus
 import pytest
-from rl_fixtures import make_tiny_base
+from rl_fixtures import make_tiny_base, tiny_policy_args, wait_for_checkpoint
 
 import lerobot_korr  # noqa: F401  (registers the furniture env and the korr policy)
 from lerobot_korr.rl.config import KORRTrainConfig
@@ -32,13 +31,7 @@ def _command(base_dir: Path, output_dir: Path, *extra: str) -> list[str]:
         sys.executable,
         "-m",
         "lerobot_korr.scripts.train_ppo",
-        "--policy.type=korr",
-        f"--policy.base_policy_path={base_dir}",
-        "--policy.device=cpu",
-        "--policy.obs_lift_dim=16",
-        "--policy.lift_hidden_dims=[32]",
-        "--policy.actor_hidden_size=32",
-        "--policy.critic_hidden_size=32",
+        *tiny_policy_args(base_dir),
         "--env.type=furniture",
         "--env.task=one_leg",
         "--env.randomness=low",
@@ -150,10 +143,7 @@ def test_train_push_ctrl_c_resume_and_refused_shape_change(tmp_path, base_dir, h
         stderr=subprocess.PIPE,
         text=True,
     )
-    deadline = time.time() + 180
-    while not (killed / "checkpoints" / "000001").exists():
-        assert proc.poll() is None and time.time() < deadline, "no first checkpoint"
-        time.sleep(0.02)
+    wait_for_checkpoint(killed, [proc], timeout=180)
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr[-3000:]

@@ -9,7 +9,6 @@ by torchrun and accelerate launch for whole runs, by hand where each rank needs 
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from rl_fixtures import make_tiny_base
+from rl_fixtures import free_port, make_tiny_base, tiny_policy_args, wait_for_checkpoint
 from safetensors.torch import load_file
 
 REPO = Path(__file__).resolve().parents[1]
@@ -27,12 +26,6 @@ TIMING_KEYS = {"time_s", "rollout_s", "update_s", "rollout_sps", "sps", "eval/ti
 @pytest.fixture(scope="module")
 def base_dir(tmp_path_factory) -> Path:
     return make_tiny_base(tmp_path_factory.mktemp("dist_base") / "diffusion")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _env(**extra: str) -> dict[str, str]:
@@ -55,13 +48,7 @@ def _rank_env(rank: int, port: int, world_size: int = 2) -> dict[str, str]:
 
 def _train_args(base_dir: Path, output_dir: Path, *extra: str) -> list[str]:
     return [
-        "--policy.type=korr",
-        f"--policy.base_policy_path={base_dir}",
-        "--policy.device=cpu",
-        "--policy.obs_lift_dim=16",
-        "--policy.lift_hidden_dims=[32]",
-        "--policy.actor_hidden_size=32",
-        "--policy.critic_hidden_size=32",
+        *tiny_policy_args(base_dir),
         "--env.type=furniture",
         "--env.task=reach",
         "--env.randomness=low",
@@ -133,7 +120,7 @@ def _rank_pid(launcher: subprocess.Popen, rank: int) -> int | None:
 
 def test_update_over_two_ranks_is_the_single_process_update(tmp_path, base_dir):
     worker = [sys.executable, str(REPO / "tests" / "distributed_worker.py"), str(base_dir)]
-    port = _free_port()
+    port = free_port()
     ranks = [
         subprocess.Popen([*worker, str(tmp_path / "two")], env=_rank_env(r, port), stderr=subprocess.PIPE)
         for r in (0, 1)
@@ -175,7 +162,7 @@ def test_update_over_two_ranks_is_the_single_process_update(tmp_path, base_dir):
 def test_killed_rank_ends_the_job_and_the_run_resumes_as_if_uninterrupted(tmp_path, base_dir):
     full, killed = tmp_path / "full", tmp_path / "killed"
     done = subprocess.run(
-        [*_torchrun(_free_port()), *_train_args(base_dir, full, "--num_iterations=5")],
+        [*_torchrun(free_port()), *_train_args(base_dir, full, "--num_iterations=5")],
         env=_env(),
         capture_output=True,
         text=True,
@@ -192,16 +179,13 @@ def test_killed_rank_ends_the_job_and_the_run_resumes_as_if_uninterrupted(tmp_pa
 
     # SIGKILL rank 1 once the first checkpoint exists, i.e. during iteration 2.
     launcher = subprocess.Popen(
-        [*_accelerate_launch(_free_port()), *_train_args(base_dir, killed, "--num_iterations=5")],
+        [*_accelerate_launch(free_port()), *_train_args(base_dir, killed, "--num_iterations=5")],
         env=_env(),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
     )
-    deadline = time.time() + 240
-    while not (killed / "checkpoints" / "000001").exists():
-        assert launcher.poll() is None and time.time() < deadline, "no first checkpoint"
-        time.sleep(0.02)
+    wait_for_checkpoint(killed, [launcher])
     victim = _rank_pid(launcher, 1)
     assert victim is not None
     os.kill(victim, signal.SIGKILL)
@@ -216,7 +200,7 @@ def test_killed_rank_ends_the_job_and_the_run_resumes_as_if_uninterrupted(tmp_pa
     assert 1 <= stopped_at < 5
 
     resumed = subprocess.run(
-        [*_torchrun(_free_port()), *_train_args(base_dir, killed, "--num_iterations=5", "--resume=true")],
+        [*_torchrun(free_port()), *_train_args(base_dir, killed, "--num_iterations=5", "--resume=true")],
         env=_env(),
         capture_output=True,
         text=True,
@@ -229,7 +213,7 @@ def test_killed_rank_ends_the_job_and_the_run_resumes_as_if_uninterrupted(tmp_pa
 
 
 def _launch_by_hand(args_of_rank: list[list[str]], timeout: float = 180) -> list[subprocess.CompletedProcess]:
-    port = _free_port()
+    port = free_port()
     command = [sys.executable, "-m", "lerobot_korr.scripts.train_ppo"]
     procs = [
         subprocess.Popen(
@@ -269,17 +253,14 @@ def test_ranks_started_with_different_configs_are_refused_naming_the_field(tmp_p
 def test_a_hung_rank_is_named_after_the_timeout(tmp_path, base_dir):
     run = tmp_path / "run"
     args = _train_args(base_dir, run, "--num_iterations=50", "--distributed_timeout_s=5")
-    port = _free_port()
+    port = free_port()
     command = [sys.executable, "-m", "lerobot_korr.scripts.train_ppo"]
     procs = [
         subprocess.Popen([*command, *args], env=_rank_env(r, port), stderr=subprocess.PIPE, text=True)
         for r in (0, 1)
     ]
     try:
-        deadline = time.time() + 240
-        while not (run / "checkpoints" / "000001").exists():
-            assert all(p.poll() is None for p in procs) and time.time() < deadline, "no first checkpoint"
-            time.sleep(0.02)
+        wait_for_checkpoint(run, procs)
         procs[1].send_signal(signal.SIGSTOP)  # rank 1 hangs (as in a stuck env step)
         t_stop = time.time()
         _, stderr = procs[0].communicate(timeout=120)
@@ -309,17 +290,14 @@ def test_ctrl_c_stops_every_rank_at_the_same_step_and_the_run_resumes(tmp_path, 
     # Its own process group, like a terminal's foreground job: Ctrl-C reaches the launcher and every rank
     # (which then also get the launcher's forwarded SIGINT).
     launcher = subprocess.Popen(
-        [*_accelerate_launch(_free_port()), *_train_args(base_dir, run, "--num_iterations=40")],
+        [*_accelerate_launch(free_port()), *_train_args(base_dir, run, "--num_iterations=40")],
         env=_env(),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
     )
-    deadline = time.time() + 240
-    while not (run / "checkpoints" / "000001").exists():
-        assert launcher.poll() is None and time.time() < deadline, "no first checkpoint"
-        time.sleep(0.02)
+    wait_for_checkpoint(run, [launcher])
     os.killpg(launcher.pid, signal.SIGINT)
     _, stderr = launcher.communicate(timeout=120)
     assert launcher.returncode == 130, stderr[-4000:]
@@ -330,7 +308,7 @@ def test_ctrl_c_stops_every_rank_at_the_same_step_and_the_run_resumes(tmp_path, 
 
     resumed = subprocess.run(
         [
-            *_torchrun(_free_port()),
+            *_torchrun(free_port()),
             *_train_args(base_dir, run, f"--num_iterations={stopped_at + 1}", "--resume=true"),
         ],
         env=_env(),

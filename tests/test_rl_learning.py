@@ -13,14 +13,13 @@ The same run over two trainer processes (16 envs each, launched with torchrun) m
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
-from rl_fixtures import shift_base_actions, train_act_base
+from rl_fixtures import free_port, shift_base_actions, train_act_base
 
 OFFSET = [0.0, 0.008, 0.0]  # metres, in the action's (x, y, z) end-effector target
 ITERATIONS = 40
@@ -115,9 +114,6 @@ def test_two_processes_correct_it_as_well(tmp_path, broken_base):
     """The same run over two trainer processes (torchrun, gloo on 127.0.0.1), 16 envs and one core each."""
     cfg = _config(broken_base, tmp_path / "run", num_workers=1)
     cfg.save(tmp_path / "train_config.json")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
     done = subprocess.run(
         [
             sys.executable,
@@ -125,7 +121,7 @@ def test_two_processes_correct_it_as_well(tmp_path, broken_base):
             "torch.distributed.run",
             "--nproc_per_node=2",
             "--master_addr=127.0.0.1",
-            f"--master_port={port}",
+            f"--master_port={free_port()}",
             "-m",
             "lerobot_korr.scripts.train_ppo",
             f"--config_path={tmp_path / 'train_config.json'}",

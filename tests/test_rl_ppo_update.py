@@ -77,21 +77,25 @@ def test_advantages_are_normalized_over_the_minibatch(norm_adv):
     assert stats["loss/policy"] == pytest.approx(0.0 if norm_adv else -3.0, abs=1e-6)
 
 
-def test_kl_early_stop_leaves_the_epoch_loop():
-    # Every row: x0 = 1, A = 1 (raw), so each epoch's one step moves w by lr (Adam's first steps on a
-    # constant gradient are lr * g / |g|). The KL before epoch e's step is exp(w) - 1 - w with w = e * lr:
-    # 0, 0.00517, 0.02140 for lr = 0.1; with target 0.01 the loop ends after epoch 2 (3 of 10 epochs).
-    x = [[1.0, 0.0, 0.0]] * 4
-    policy, buf, opt, cfg = _setup(
-        x,
+def _steady_push(update_epochs: int, target_kl: float):
+    # Every row: x0 = 1, A = 1 (raw), so each epoch's one step moves w by lr = 0.1 (Adam's first steps on a
+    # constant gradient are lr * g / |g|).
+    return _setup(
+        [[1.0, 0.0, 0.0]] * 4,
         [1.0] * 4,
         [0.0] * 4,
         norm_adv=False,
         dynamics_coef=0.0,
         lr_actor=0.1,
-        update_epochs=10,
-        target_kl=0.01,
+        update_epochs=update_epochs,
+        target_kl=target_kl,
     )
+
+
+def test_kl_early_stop_leaves_the_epoch_loop():
+    # The KL before epoch e's step is exp(w) - 1 - w with w = 0.1 e: 0, 0.00517, 0.02140; with target 0.01
+    # the loop ends after epoch 2 (3 of 10 epochs).
+    policy, buf, opt, cfg = _steady_push(update_epochs=10, target_kl=0.01)
     stats = _update(policy, buf, opt, cfg)
     assert stats["ppo/epochs"] == 3
     assert opt.critic.state[policy.v]["step"].item() == 3  # no step after the stop
@@ -99,17 +103,7 @@ def test_kl_early_stop_leaves_the_epoch_loop():
     assert stats["ppo/approx_kl"] == pytest.approx(sum(kls) / 3, rel=1e-3)
 
     # A target above every epoch's KL runs all epochs.
-    policy, buf, opt, cfg = _setup(
-        x,
-        [1.0] * 4,
-        [0.0] * 4,
-        norm_adv=False,
-        dynamics_coef=0.0,
-        lr_actor=0.1,
-        update_epochs=4,
-        target_kl=1.0,
-    )
-    assert _update(policy, buf, opt, cfg)["ppo/epochs"] == 4
+    assert _update(*_steady_push(update_epochs=4, target_kl=1.0))["ppo/epochs"] == 4
 
 
 def test_gradients_are_clipped_per_optimizer_group():

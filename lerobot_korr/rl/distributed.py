@@ -73,16 +73,14 @@ class Distributed:
         self,
         rank: int = 0,
         world_size: int = 1,
-        local_rank: int = 0,
         device: torch.device | str = "cpu",
         control_group: Any = None,
         store: Any = None,
     ) -> None:
-        self.rank, self.world_size, self.local_rank = rank, world_size, local_rank
+        self.rank, self.world_size = rank, world_size
         self.device = torch.device(device)
         self._control = control_group
         self._store = store
-        self._seq = 0
         # Where the run is (e.g. "iteration 3"), for the messages about a lost rank.
         self.context = "start-up"
         self.comm = CommStats()
@@ -115,7 +113,6 @@ class Distributed:
         run = cls(
             rank=state.process_index,
             world_size=state.num_processes,
-            local_rank=state.local_process_index,
             # accelerate names the CPU "cpu:0", which tensors never report; use the plain name.
             device="cpu" if state.device.type == "cpu" else state.device,
             control_group=control,
@@ -354,10 +351,9 @@ class Distributed:
         return bool(message[0] > 0), message[2:]
 
     def _collective(self, fn: Callable[[], Any], where: str) -> None:
-        self._seq += 1
         if self._store is not None:
             with contextlib.suppress(Exception):
-                self._store.set(_MARKER.format(rank=self.rank), f"{self._seq}|{self.context}, {where}")
+                self._store.set(_MARKER.format(rank=self.rank), f"{self.context}, {where}")
         try:
             fn()
         except RuntimeError as e:  # torch.distributed.DistBackendError is one
@@ -385,7 +381,7 @@ class Distributed:
         else:
             text += ". Every rank still responds: one of them left the collective (see its own error)"
         markers = self._read(_MARKER)
-        seen = "; ".join(f"rank {r}: {v.partition('|')[2] or 'none yet'}" for r, v in sorted(markers.items()))
+        seen = "; ".join(f"rank {r}: {place or 'none yet'}" for r, place in sorted(markers.items()))
         return f"{text}. Last sync point of each rank: {seen}."
 
     def _silent_ranks(self) -> list[int] | None:
