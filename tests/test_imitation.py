@@ -240,3 +240,39 @@ def test_checkpoint_is_what_lerobot_train_writes(dataset_root: Path, tmp_path: P
     }
     train_cfg = json.loads((ours / "train_config.json").read_text())
     assert train_cfg["dataset"]["repo_id"] == REPO_ID and train_cfg["steps"] == 2
+
+
+def test_sigterm_saves_a_checkpoint_that_resumes(dataset_root: Path, tmp_path: Path) -> None:
+    """A run ended by SIGTERM (or a background run's ignored-SIGINT Ctrl-C) saves where it stopped."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    cmd = [
+        str(Path(sys.executable).with_name("lerobot-korr-train-base")),
+        f"--dataset.repo_id={REPO_ID}",
+        f"--dataset.root={dataset_root}",
+        "--policy.down_dims=[16,32]",
+        "--policy.diffusion_step_embed_dim=16",
+        "--policy.n_groups=4",
+        "--policy.kernel_size=3",
+        "--steps=100000",
+        "--batch_size=4",
+        "--save_freq=100000",
+        "--log_freq=1",
+        f"--output_dir={out}",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    metrics = out / "metrics.jsonl"
+    deadline = time.monotonic() + 300
+    while not (metrics.exists() and metrics.read_text().count("\n") >= 3):
+        assert proc.poll() is None, proc.stderr.read()[-2000:]
+        assert time.monotonic() < deadline, "training never started"
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=120)
+    last = out / "checkpoints/last"
+    assert last.is_symlink()
+    saved_step = json.loads((last / "training_state/training_step.json").read_text())["step"]
+    assert saved_step >= 3
+    assert not list((out / "checkpoints").glob(".*tmp"))  # no half-written checkpoint left behind

@@ -20,10 +20,12 @@ with `DiffusionPolicy.from_pretrained` or `--policy.base_policy_path=<pretrained
 other.
 """
 
+import contextlib
 import json
 import logging
 import os
 import shutil
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -126,6 +128,17 @@ def _write_atomically(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """A second Ctrl-C or SIGTERM while the checkpoint is written must not leave it half-written."""
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 class BaseTrainer:
@@ -313,14 +326,22 @@ class BaseTrainer:
                     last_saved = self.save()
         except KeyboardInterrupt:
             logging.warning("Interrupted at step %d: saving a checkpoint to resume from", self.step)
-            last_saved = self.save()
+            with _signals_held():
+                last_saved = self.save()
         finally:
             bar.close()
         return last_saved
 
 
+def _interrupt(signum: int, frame) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    # A run started in the background ignores SIGINT, and session ends send SIGTERM: both save and stop.
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
     import lerobot_korr  # noqa: F401 - registers the furniture env and korr policy with LeRobot
 
     cfg = draccus.parse(config_class=TrainBaseConfig)
