@@ -65,6 +65,13 @@ def test_hub_round_trip_base_by_repo_id_push_and_load_back(hub, tmp_path):
 
     loaded = _run_stage("load", tmp_path, online)
     assert loaded["actions"] == pushed["actions"]
+    # The base's later commit changed its weights: the same residual on "main" acts differently, so the
+    # equality above holds only because the saved policy keeps loading the pinned first commit.
+    assert loaded["main_base_dir"].endswith(pushed["base_commit_v2"])
+    assert loaded["actions_on_main"] != pushed["actions"]
+    assert loaded["card_metadata"]["base_model"] == BASE_REPO
+    assert loaded["card_metadata"]["library_name"] == "lerobot"
+    assert {"lerobot", "robotics", "korr"} <= set(loaded["card_metadata"]["tags"])
     assert loaded["embedded_actions"] == pushed["embedded_actions"]
     assert Path(loaded["embedded_base_dir"]).parts[-1] == "base"
     assert loaded["base_revision"] == pushed["base_commit_v1"]
@@ -117,9 +124,14 @@ def _stage_push(work: Path) -> dict:
     v1 = api.upload_folder(repo_id=BASE_REPO, folder_path=base_dir, commit_message="tiny diffusion base").oid
 
     policy = KORRPolicy(KORRConfig(base_policy_path=BASE_REPO, device="cpu"))
-    # A later commit on the base repo must not change what the saved korr policy loads.
-    (work / "NOTES.md").write_text("a later change to the base repo\n")
-    v2 = api.upload_file(path_or_fileobj=work / "NOTES.md", path_in_repo="NOTES.md", repo_id=BASE_REPO).oid
+    # A later commit on the base repo, with other weights, must not change what the saved korr policy loads.
+    retrained = make_diffusion_base(work / "base_retrained", seed=1)
+    v2 = api.upload_file(
+        path_or_fileobj=retrained / "model.safetensors",
+        path_in_repo="model.safetensors",
+        repo_id=BASE_REPO,
+        commit_message="retrained base",
+    ).oid
 
     torch.manual_seed(0)
     with torch.no_grad():
@@ -154,7 +166,8 @@ def _stage_push(work: Path) -> dict:
 
 def _stage_load(work: Path) -> dict:
     import torch
-    from huggingface_hub import HfApi, hf_hub_download
+    from huggingface_hub import HfApi, ModelCard, hf_hub_download
+    from lerobot.configs import PreTrainedConfig
     from policy_fixtures import random_observation
     from safetensors import safe_open
 
@@ -164,15 +177,28 @@ def _stage_load(work: Path) -> dict:
     policy = KORRPolicy.from_pretrained(KORR_REPO)
     torch.manual_seed(7)
     actions = policy.select_action(random_observation(3, seed=5))
+    on_main: dict = {}
+    if not offline:
+        # The same saved residual with its pin dropped: the base comes from the repo's "main" instead.
+        unpinned = PreTrainedConfig.from_pretrained(KORR_REPO)
+        unpinned.base_policy_revision = None
+        main = KORRPolicy.from_pretrained(KORR_REPO, config=unpinned)
+        torch.manual_seed(7)
+        on_main = {
+            "actions_on_main": main.select_action(random_observation(3, seed=5)).tolist(),
+            "main_base_dir": str(main.base_dir),
+        }
     embedded = KORRPolicy.from_pretrained(EMBED_REPO)
     torch.manual_seed(8)
     embedded_actions = embedded.predict_action_chunk(random_observation(2, seed=6))
     card = Path(hf_hub_download(KORR_REPO, "README.md")).read_text()
     korr_weights = Path(hf_hub_download(KORR_REPO, "model.safetensors"))
     return {
+        **on_main,
         "actions": actions.tolist(),
         "embedded_actions": embedded_actions.tolist(),
         "embedded_base_dir": str(embedded.base_dir),
+        "card_metadata": ModelCard(card).data.to_dict(),
         "base_revision": policy.config.base_policy_revision,
         "card_mentions": {
             "base": BASE_REPO in card and policy.config.base_policy_revision in card,

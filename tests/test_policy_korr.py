@@ -134,7 +134,7 @@ def test_per_env_queues_refill_only_reset_sub_envs(base_dir):
     assert torch.allclose(a[1], expected[0], atol=1e-6)
     assert not torch.allclose(a[1], chunk[1, 2])
     for env in (0, 2):
-        full = korr._chunk[env]
+        full = korr.frozen_base._chunk[env]
         assert torch.equal(a[env], full[3])
 
     # The untouched sub-envs (at index 4 of 8 now) run out four steps before the reset one does.
@@ -495,3 +495,68 @@ def test_embed_base_makes_a_self_contained_checkpoint(tmp_path):
     korr.save_pretrained(tmp_path / "korr_ref_only")
     with pytest.raises(ValueError, match="does not exist"):
         KORRPolicy.from_pretrained(tmp_path / "korr_ref_only")
+
+
+def test_korr_processors_pass_data_through_unchanged(base_dir, tmp_path):
+    """Evaluated as `lerobot-eval` runs it (factory-built from the save, its saved pre/post-processors around
+    `select_action`), a korr policy acts exactly as `select_action` called directly on raw observations."""
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from lerobot_korr.envs.configs import FurnitureEnvConfig
+
+    korr = make_korr(base_dir, obs_lift_dim=32, deterministic_eval=False)
+    perturb_residual(korr)
+    korr.save_pretrained(tmp_path / "korr")
+    cfg = PreTrainedConfig.from_pretrained(tmp_path / "korr")
+    cfg.pretrained_path = tmp_path / "korr"
+    evaluated = make_policy(cfg, env_cfg=FurnitureEnvConfig())
+    preprocessor, postprocessor = make_pre_post_processors(
+        policy_cfg=cfg,
+        pretrained_path=cfg.pretrained_path,
+        preprocessor_overrides={
+            "device_processor": {"device": "cpu"},
+            "rename_observations_processor": {"rename_map": {}},
+        },
+    )
+    direct = KORRPolicy.from_pretrained(tmp_path / "korr")
+    for step in range(12):  # crosses a chunk boundary; the residual is sampled, so RNG use must match too
+        obs = random_observation(3, seed=step)
+        torch.manual_seed(step)
+        through = postprocessor(evaluated.select_action(preprocessor({**obs, "task": ["one_leg"] * 3})))
+        torch.manual_seed(step)
+        assert torch.equal(through, direct.select_action(obs)), f"step {step}"
+    # A single unbatched observation gets its batch dimension from the pre-processor and loses nothing.
+    obs = random_observation(1, seed=50)
+    evaluated.reset()
+    direct.reset()
+    torch.manual_seed(0)
+    through = postprocessor(evaluated.select_action(preprocessor({k: v[0] for k, v in obs.items()})))
+    torch.manual_seed(0)
+    assert torch.equal(through, direct.select_action(obs))
+
+
+def test_model_card_metadata_is_valid_yaml_naming_the_local_base(base_dir):
+    from huggingface_hub import ModelCard
+
+    korr = make_korr(base_dir, tags=["extra"])
+    card = korr.make_model_card(
+        env_type="furniture",
+        task="one_leg",
+        success_rates={"base": 0.5, "korr": 0.75},
+        n_episodes=20,
+        dataset_repo_id="local/furniture_one_leg_low",
+        notes="Trained for 3 iterations.",
+    )
+    metadata = ModelCard(str(card)).data.to_dict()
+    assert metadata == {
+        "datasets": "local/furniture_one_leg_low",
+        "library_name": "lerobot",
+        "license": "apache-2.0",
+        "pipeline_tag": "robotics",
+        "tags": ["extra", "koopman", "korr", "lerobot", "residual-rl", "robotics"],
+    }  # a local base is no Hub model: no base_model entry
+    text = card.text
+    assert f"**Base policy:** `{korr.config.base_policy_path}` (diffusion, 8-step chunks)" in text
+    assert "| policy | success rate (20 episodes) |" in text and "| korr | 75.0% |" in text
+    assert "--env.type=furniture --env.task=one_leg" in text and text.rstrip().endswith("3 iterations.")

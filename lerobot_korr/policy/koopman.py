@@ -1,6 +1,10 @@
-"""Dynamics models the residual conditions on: deep Koopman (KORR) and a non-linear MLP baseline.
+"""Dynamics models the residual conditions on: deep Koopman (KORR), a non-linear MLP, and none (ResiP).
 
-All of them work in the base policy's normalized state/action spaces.
+All of them work in the base policy's normalized state/action spaces and share one interface:
+
+    imagine(x, a) -> (B, output_dim)    what the residual actor conditions on
+    loss(x, a, x_next, mask) -> scalar  the model's prediction loss on transitions
+    encode(x) -> (B, encoded_dim)       the space a goal state is compared in (g(x) for Koopman, else x)
 """
 
 from __future__ import annotations
@@ -105,6 +109,7 @@ class KoopmanDynamics(nn.Module):
         self.lift = nn.Sequential(*layers)
         self.operator = KoopmanOperator(lift_dim, action_dim, parameterization, init_std, max_spectral_norm)
         self.output_dim = lift_dim
+        self.encoded_dim = lift_dim
 
     def imagine(self, x: Tensor, action: Tensor) -> Tensor:
         """The imagined next latent z' = A g(x) + B a."""
@@ -113,6 +118,10 @@ class KoopmanDynamics(nn.Module):
     def loss(self, x: Tensor, action: Tensor, x_next: Tensor, mask: Tensor | None = None) -> Tensor:
         """Koopman prediction loss ||g(x_{t+1}) - (A g(x_t) + B a_t)||^2 (MSE, as in the paper)."""
         return masked_mse(self.imagine(x, action), self.lift(x_next), mask)
+
+    def encode(self, x: Tensor) -> Tensor:
+        """The imagined latent lives in the lifted space, so a goal is compared there too."""
+        return self.lift(x)
 
 
 class MLPDynamics(nn.Module):
@@ -132,9 +141,32 @@ class MLPDynamics(nn.Module):
             nn.Linear(hidden_dim, state_dim),
         )
         self.output_dim = state_dim
+        self.encoded_dim = state_dim
 
     def imagine(self, x: Tensor, action: Tensor) -> Tensor:
         return x + self.net(torch.cat([x, action], dim=-1))
 
     def loss(self, x: Tensor, action: Tensor, x_next: Tensor, mask: Tensor | None = None) -> Tensor:
         return masked_mse(self.imagine(x, action), x_next, mask)
+
+    def encode(self, x: Tensor) -> Tensor:
+        return x
+
+
+class NoDynamics(nn.Module):
+    """ResiP: no dynamics model; the actor sees the state and the base action, [x, a]."""
+
+    def __init__(self, state_dim: int, action_dim: int) -> None:
+        super().__init__()
+        self.output_dim = state_dim + action_dim
+        self.encoded_dim = state_dim
+
+    def imagine(self, x: Tensor, action: Tensor) -> Tensor:
+        return torch.cat([x, action], dim=-1)
+
+    def loss(self, x: Tensor, action: Tensor, x_next: Tensor, mask: Tensor | None = None) -> Tensor:
+        """A constant 0 without gradient: there is nothing to train."""
+        return torch.zeros((), device=x.device)
+
+    def encode(self, x: Tensor) -> Tensor:
+        return x

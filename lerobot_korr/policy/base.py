@@ -1,0 +1,495 @@
+"""The frozen base policy of `korr`: finding a LeRobot chunking checkpoint, loading it, and running it.
+
+Finding a base (`find_base`): a reference is a local checkpoint folder, a Hub repo id (pinned to the commit it
+was loaded at), or, for a `korr` save made with `embed_base=True`, the copy under `<save>/base/`.
+
+Running a base (`FrozenBase`): the checkpoint is loaded with LeRobot's own factory and saved processors,
+frozen, and stepped per sub-env: each sub-env has its own chunk queue and observation history, a sub-env
+whose queue is empty gets a fresh chunk (the base runs batched over those sub-envs only), and `reset(env_ids)`
+restarts single sub-envs. Everything it returns lives in the base's normalized spaces.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from huggingface_hub import snapshot_download
+from huggingface_hub.constants import CONFIG_NAME, SAFETENSORS_SINGLE_FILE
+from huggingface_hub.errors import (
+    EntryNotFoundError,
+    HfHubHTTPError,
+    HFValidationError,
+    LocalEntryNotFoundError,
+    RepositoryNotFoundError,
+    RevisionNotFoundError,
+)
+from huggingface_hub.utils import validate_repo_id
+from lerobot.configs import FeatureType, PolicyFeature, PreTrainedConfig
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.processor import DeviceProcessorStep
+from lerobot.utils.constants import (
+    ACTION,
+    OBS_STATE,
+    POLICY_POSTPROCESSOR_DEFAULT_NAME,
+    POLICY_PREPROCESSOR_DEFAULT_NAME,
+)
+from safetensors import SafetensorError, safe_open
+from torch import Tensor, nn
+
+# Policy types whose `predict_action_chunk` we know how to feed from outside their own queues.
+# Diffusion takes (B, n_obs_steps, ...) observation histories, the others a single (B, ...) observation.
+SUPPORTED_BASE_TYPES = ("diffusion", "act")
+_HISTORY_BASE_TYPES = ("diffusion",)
+_STATE_LIKE = (FeatureType.STATE, FeatureType.ENV)
+_REQUIRED_BASE_FILES = (
+    CONFIG_NAME,
+    SAFETENSORS_SINGLE_FILE,
+    f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json",
+    f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json",
+)
+_COMMIT_RE = re.compile(r"^[0-9a-f]{40}$")
+# Where a checkpoint saved with `embed_base=True` keeps its copy of the base checkpoint.
+EMBEDDED_BASE_DIR = "base"
+
+
+class BaseCheckpointError(ValueError):
+    """The base policy reference does not resolve to a usable LeRobot chunking-policy checkpoint."""
+
+
+def check_safetensors_file(path: str | Path, what: str) -> list[str]:
+    """Open a safetensors file's header and return its tensor names; a clear error if it is corrupt."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return list(f.keys())
+    except (SafetensorError, OSError, ValueError) as e:
+        raise ValueError(
+            f"{what}: {path} is not a readable safetensors file (corrupt or truncated?): {e}"
+        ) from e
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Finding a base
+
+
+@dataclass(frozen=True)
+class BaseSource:
+    """Where a base checkpoint was found.
+
+    directory: the local checkpoint folder the base loads from (a Hub snapshot for a Hub base).
+    reference: the base as a config records it in memory: an absolute local path or a Hub repo id.
+    revision: the Hub commit a Hub base is pinned to; None for a local base.
+    embedded: loaded from the copy a `korr` save keeps under `base/` (the reference is then provenance only).
+    """
+
+    directory: Path
+    reference: str
+    revision: str | None
+    embedded: bool = False
+
+    @property
+    def on_hub(self) -> bool:
+        return self.revision is not None
+
+
+def _looks_like_local_path(reference: str) -> bool:
+    return (
+        reference.startswith(("/", "./", "../", "~", "."))
+        or reference.count("/") > 1
+        or "\\" in reference
+        or Path(reference).suffix in (".json", ".safetensors")
+    )
+
+
+def find_base(
+    reference: str, revision: str | None = None, *, embedded: str | Path | None = None
+) -> BaseSource:
+    """Resolve a base reference to a checked local checkpoint folder.
+
+    reference: a local folder or a Hub repo id.
+    revision: the Hub revision to fetch; the commit it resolves to is returned, so it can be pinned.
+        Ignored for local folders.
+    embedded: the copy of the base a `korr` save made with `embed_base=True` carries; it is loaded instead
+        and `reference` is kept as provenance.
+
+    A Hub repo is fetched with `snapshot_download` (which honours `HF_HUB_OFFLINE=1` by serving the cache);
+    the snapshot directory is named after the commit, which is what gets pinned.
+    """
+    if embedded is not None:
+        directory = Path(embedded)
+        _check_checkpoint_dir(directory, f"{reference} (embedded copy)")
+        return BaseSource(directory=directory, reference=reference, revision=revision, embedded=True)
+    local = Path(reference).expanduser()
+    if local.is_dir():
+        _check_checkpoint_dir(local, reference)
+        resolved = local.resolve()
+        return BaseSource(directory=resolved, reference=str(resolved), revision=None)
+    if local.exists():
+        raise BaseCheckpointError(
+            f"base_policy_path {reference!r} is a file, not a LeRobot checkpoint directory"
+        )
+    if _looks_like_local_path(reference):
+        raise BaseCheckpointError(f"base_policy_path {reference!r} does not exist")
+    try:
+        validate_repo_id(reference)
+    except HFValidationError as e:
+        raise BaseCheckpointError(
+            f"base_policy_path {reference!r} is neither an existing directory nor a valid Hub repo id"
+        ) from e
+    try:
+        snapshot = Path(
+            snapshot_download(
+                repo_id=reference,
+                revision=revision,
+                allow_patterns=["*.json", "*.safetensors"],
+            )
+        )
+    except (RepositoryNotFoundError, RevisionNotFoundError, EntryNotFoundError, LocalEntryNotFoundError) as e:
+        where = f"{reference}@{revision}" if revision else reference
+        raise BaseCheckpointError(
+            f"base policy {where!r} is not a local directory and could not be fetched from the Hub "
+            f"(offline={os.environ.get('HF_HUB_OFFLINE', '0')}): {e}"
+        ) from e
+    except HfHubHTTPError as e:
+        raise BaseCheckpointError(f"fetching base policy {reference!r} from the Hub failed: {e}") from e
+    _check_checkpoint_dir(snapshot, reference)
+    commit = snapshot.name if _COMMIT_RE.match(snapshot.name) else revision
+    return BaseSource(directory=snapshot, reference=reference, revision=commit)
+
+
+def embedded_base_dir(korr_dir: Path, what: str) -> Path:
+    """The `base/` folder of a `korr` save made with `embed_base=True`; `what` names the save in errors."""
+    embedded = Path(korr_dir) / EMBEDDED_BASE_DIR
+    if not embedded.is_dir():
+        raise FileNotFoundError(
+            f"{what} was saved with embed_base=True but has no {EMBEDDED_BASE_DIR}/ directory"
+        )
+    return embedded
+
+
+def _check_checkpoint_dir(directory: Path, reference: str) -> None:
+    missing = [name for name in _REQUIRED_BASE_FILES if not (directory / name).is_file()]
+    if missing:
+        raise BaseCheckpointError(
+            f"base_policy_path {reference!r} is not a LeRobot policy checkpoint: "
+            f"missing {', '.join(missing)} "
+            f"(expected a directory written by PreTrainedPolicy.save_pretrained plus its saved processors)"
+        )
+    try:
+        policy_type = json.loads((directory / CONFIG_NAME).read_text()).get("type")
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise BaseCheckpointError(f"base policy {reference!r}: {CONFIG_NAME} is not valid JSON: {e}") from e
+    if not policy_type:
+        raise BaseCheckpointError(f"base policy {reference!r}: {CONFIG_NAME} has no 'type' field")
+    if policy_type == "korr":
+        raise BaseCheckpointError(f"base policy {reference!r} is itself a korr policy; use its base instead")
+    if policy_type not in SUPPORTED_BASE_TYPES:
+        raise BaseCheckpointError(
+            f"base policy {reference!r} has type {policy_type!r}, which is not a supported chunking policy "
+            f"(supported: {', '.join(SUPPORTED_BASE_TYPES)})"
+        )
+    check_safetensors_file(directory / SAFETENSORS_SINGLE_FILE, f"base policy {reference!r}")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Loading and running a base
+
+
+def _device_override(directory: Path, device: str) -> dict[str, Any]:
+    # A base trained on a GPU saved `device: cuda` in its pre-processor; run it where the korr policy runs.
+    steps = json.loads((directory / f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json").read_text()).get("steps", [])
+    if any(step.get("registry_name") == "device_processor" for step in steps):
+        return {"device_processor": {"device": device}}
+    return {}
+
+
+def _check_chunking(config: PreTrainedConfig) -> None:
+    n_action_steps = getattr(config, "n_action_steps", None)
+    if not isinstance(n_action_steps, int) or n_action_steps < 1:
+        raise ValueError(
+            f"base policy type {config.type!r} is not a chunking policy (no positive n_action_steps)"
+        )
+    if config.type not in _HISTORY_BASE_TYPES and getattr(config, "n_obs_steps", 1) != 1:
+        raise ValueError(f"a {config.type!r} base must use n_obs_steps=1, got {config.n_obs_steps}")
+    if getattr(config, "temporal_ensemble_coeff", None) is not None:
+        raise ValueError("an ACT base with temporal ensembling does not execute chunks; korr needs chunks")
+
+
+def _check_weights(policy: nn.Module, directory: Path) -> None:
+    stored = set(check_safetensors_file(directory / SAFETENSORS_SINGLE_FILE, "base policy weights"))
+    params = dict(policy.state_dict())
+    # `save_model` drops aliases of shared tensors, so a name is only missing if its storage is too.
+    stored_ptrs = {params[k].data_ptr() for k in stored if k in params}
+    missing = [k for k, v in params.items() if k not in stored and v.data_ptr() not in stored_ptrs]
+    if missing:
+        raise ValueError(
+            f"base policy weights {directory / SAFETENSORS_SINGLE_FILE} lack {len(missing)} tensors the "
+            f"{type(policy).__name__} needs (e.g. {missing[:3]}); the checkpoint does not match its config"
+        )
+
+
+class FrozenBase(nn.Module):
+    """A LeRobot chunking policy, frozen and run per sub-env in its own normalized spaces.
+
+        normalize(observation) -> dict      raw batched observation -> normalized base inputs (checked)
+        actions(normalized, noise) -> (B, A) the next normalized action of every sub-env's chunk queue
+        chunk(normalized, noise) -> (B, n_action_steps, A)   a fresh chunk, the queues untouched
+        state(normalized, frame) -> (B, state_dim)           the state-like inputs, flat, `state_keys` order
+        unnormalize(action) / normalize_action(action)       the base's own action post-/pre-processing
+        reset(env_ids)                                       restart the queues of all or some sub-envs
+
+    `policy` is the LeRobot policy itself (eval mode, no gradients, ever), `config` its config, and
+    `preprocessor` / `postprocessor` the processors saved with it.
+    """
+
+    def __init__(self, directory: Path, device: str, num_inference_steps: int | None = None) -> None:
+        super().__init__()
+        directory = Path(directory)
+        config = PreTrainedConfig.from_pretrained(directory)
+        _check_chunking(config)
+        config.device = device
+        config.pretrained_path = directory
+        if num_inference_steps is not None:
+            if not hasattr(config, "num_inference_steps"):
+                raise ValueError(
+                    f"base_num_inference_steps is set but the base policy ({config.type}) "
+                    "has no inference steps"
+                )
+            config.num_inference_steps = num_inference_steps
+
+        policy = get_policy_class(config.type).from_pretrained(directory, config=config)
+        _check_weights(policy, directory)
+        policy.eval()
+        policy.requires_grad_(False)
+        self.policy = policy
+        self.config = config
+        self.directory = directory
+        self.preprocessor, self.postprocessor = make_pre_post_processors(
+            config,
+            pretrained_path=str(directory),
+            preprocessor_overrides=_device_override(directory, str(device)),
+        )
+        # Follows `.to(...)` without being saved, so the base's device is known without a parameter scan.
+        self.register_buffer("_device_probe", torch.empty(0), persistent=False)
+
+        action = config.output_features.get(ACTION)
+        if action is None:
+            raise ValueError("the base policy has no 'action' output feature")
+        state_keys = [k for k, ft in config.input_features.items() if ft.type in _STATE_LIKE]
+        state_keys.sort(key=lambda k: k != OBS_STATE)
+        if not state_keys:
+            raise ValueError("the base policy has no state inputs; korr needs a state to condition on")
+        self.state_keys: list[str] = state_keys
+        self.input_keys: list[str] = list(config.input_features)
+        self.state_dim = sum(math.prod(config.input_features[k].shape) for k in state_keys)
+        self.action_dim = math.prod(action.shape)
+        self.n_action_steps = int(config.n_action_steps)
+        self.n_obs_steps = int(getattr(config, "n_obs_steps", 1))
+        self.takes_history = config.type in _HISTORY_BASE_TYPES
+
+        self._chunk: Tensor | None = None
+        self._chunk_index: Tensor | None = None
+        self._history: dict[str, Tensor] = {}
+        self._fresh: Tensor | None = None
+        self._preprocessor_device: torch.device | None = None
+        self.reset()
+
+    def train(self, mode: bool = True) -> FrozenBase:
+        super().train(mode)
+        self.policy.eval()  # frozen: no dropout, no batch-norm updates, ever
+        return self
+
+    @property
+    def device(self) -> torch.device:
+        return self._device_probe.device
+
+    # ------------------------------------------------------------------ features
+
+    def check_features(
+        self, inputs: dict[str, PolicyFeature] | None, outputs: dict[str, PolicyFeature] | None
+    ) -> None:
+        """Compare a data source's features (an env's or a dataset's) with the base's; empty means unknown."""
+        inputs, outputs = inputs or {}, outputs or {}
+        action = self.config.output_features[ACTION]
+        if ACTION in outputs and tuple(outputs[ACTION].shape) != tuple(action.shape):
+            raise ValueError(
+                f"action shape mismatch: the base policy outputs action of shape {tuple(action.shape)} "
+                f"but the env/dataset expects {tuple(outputs[ACTION].shape)}"
+            )
+        if not inputs:
+            return
+        for key, ft in self.config.input_features.items():
+            if key not in inputs:
+                raise ValueError(
+                    f"the base policy needs input {key!r} of shape {tuple(ft.shape)} but the env/dataset "
+                    f"provides only {sorted(inputs)}"
+                )
+            if tuple(inputs[key].shape) != tuple(ft.shape):
+                raise ValueError(
+                    f"{key} shape mismatch: the base policy expects {tuple(ft.shape)} but the env/dataset "
+                    f"provides {tuple(inputs[key].shape)}"
+                )
+
+    def features(self) -> tuple[dict[str, PolicyFeature], dict[str, PolicyFeature]]:
+        """Copies of the base's (input, output) features."""
+        inputs = {
+            k: PolicyFeature(type=ft.type, shape=tuple(ft.shape))
+            for k, ft in self.config.input_features.items()
+        }
+        outputs = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=self.config.output_features[ACTION].shape)
+        }
+        return inputs, outputs
+
+    # ------------------------------------------------------------------ normalization
+
+    def _check_observation(self, observation: dict[str, Tensor]) -> int:
+        batch_size = None
+        for key in self.input_keys:
+            if key not in observation:
+                raise KeyError(
+                    f"observation lacks {key!r}, which the base policy needs; got keys {sorted(observation)}"
+                )
+            value = observation[key]
+            expected = tuple(self.config.input_features[key].shape)
+            if not isinstance(value, Tensor) or value.ndim != len(expected) + 1:
+                shape = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
+                raise ValueError(f"{key} must be a batched tensor of shape (B, *{expected}), got {shape}")
+            if tuple(value.shape[1:]) != expected:
+                raise ValueError(
+                    f"{key} shape mismatch: the base policy expects {expected} per env, "
+                    f"got {tuple(value.shape[1:])}"
+                )
+            if batch_size is None:
+                batch_size = value.shape[0]
+            elif value.shape[0] != batch_size:
+                raise ValueError(f"{key} has batch size {value.shape[0]}, other inputs have {batch_size}")
+            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                bad = (~torch.isfinite(value)).flatten(1).any(dim=1).nonzero().flatten().tolist()
+                raise ValueError(f"{key} contains NaN or infinite values (sub-envs {bad})")
+        return int(batch_size)
+
+    def preprocess(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The base's own pre-processor on the base's device, unchecked (any leading dims, `action` too)."""
+        device = self.device
+        if self._preprocessor_device != device:
+            # The pre-processor moves data to the device it was built for; after `.to(...)` it must follow the
+            # policy instead (its normalizer moves its statistics to the data's device itself).
+            for step in self.preprocessor.steps:
+                if isinstance(step, DeviceProcessorStep):
+                    step.device = str(device)
+                    step.__post_init__()
+            self._preprocessor_device = device
+        return self.preprocessor({k: v.to(device) for k, v in batch.items()})
+
+    def normalize(self, observation: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Raw batched observation (keys as `preprocess_observation` makes them) -> normalized inputs."""
+        self._check_observation(observation)
+        return self.preprocess({k: observation[k] for k in self.input_keys})
+
+    def state(self, normalized: dict[str, Tensor], frame: int | None = None) -> Tensor:
+        """Flat float state in `state_keys` order; `frame` picks one step of (B, T, D) inputs."""
+        parts = [normalized[k] if frame is None else normalized[k][:, frame] for k in self.state_keys]
+        return torch.cat([p.flatten(start_dim=1).float() for p in parts], dim=-1)
+
+    def unnormalize(self, action: Tensor) -> Tensor:
+        """Normalized action (B, A) -> raw env action with the base's own post-processor (on CPU)."""
+        return self.postprocessor(action)
+
+    def normalize_action(self, action: Tensor) -> Tensor:
+        """Raw action (B, A) -> the base's normalized action space (the inverse of `unnormalize`)."""
+        first_state = self.state_keys[0]
+        placeholder = torch.zeros((action.shape[0], *self.config.input_features[first_state].shape))
+        return self.preprocess({first_state: placeholder, ACTION: action})[ACTION]
+
+    # ------------------------------------------------------------------ per-env chunk queues
+
+    def reset(self, env_ids: Sequence[int] | Tensor | None = None) -> None:
+        """Clear the chunk queues and observation histories of all sub-envs, or of `env_ids` only."""
+        if env_ids is None or self._chunk_index is None:
+            self._chunk = None
+            self._chunk_index = None
+            self._history = {}
+            self._fresh = None
+            return
+        ids = torch.as_tensor(env_ids, dtype=torch.long).flatten().to(self._chunk_index.device)
+        if ids.numel() and (ids.min() < 0 or ids.max() >= self._chunk_index.shape[0]):
+            raise IndexError(f"env_ids {ids.tolist()} out of range for {self._chunk_index.shape[0]} sub-envs")
+        self._chunk_index[ids] = self.n_action_steps
+        self._fresh[ids] = True
+
+    def _update_history(self, normalized: dict[str, Tensor], batch_size: int, device: torch.device) -> None:
+        if self._chunk is None or self._chunk.shape[0] != batch_size or self._chunk.device != device:
+            self._chunk = torch.zeros(batch_size, self.n_action_steps, self.action_dim, device=device)
+            self._chunk_index = torch.full(
+                (batch_size,), self.n_action_steps, dtype=torch.long, device=device
+            )
+            self._fresh = torch.ones(batch_size, dtype=torch.bool, device=device)
+            self._history = {}
+        if not self.takes_history:
+            self._history = {k: normalized[k] for k in self.input_keys}
+            self._fresh.zero_()
+            return
+        fresh = self._fresh
+        for key in self.input_keys:
+            current = normalized[key]
+            previous = self._history.get(key)
+            if self.n_obs_steps == 1:
+                history = current.unsqueeze(1)
+            elif previous is None:
+                history = current.unsqueeze(1).expand(-1, self.n_obs_steps, *current.shape[1:]).clone()
+            else:
+                history = torch.cat([previous[:, 1:], current.unsqueeze(1)], dim=1)
+                # A sub-env that just reset starts its history with copies of its first observation (as
+                # LeRobot's `populate_queues` does), not with the previous episode's frames.
+                if bool(fresh.any()):
+                    history[fresh] = current[fresh].unsqueeze(1).expand_as(history[fresh])
+            self._history[key] = history
+        self._fresh.zero_()
+
+    def _predict_chunk(self, inputs: dict[str, Tensor], noise: Tensor | None) -> Tensor:
+        """Normalized base action chunk (b, n_action_steps, A) for the base's (history) inputs."""
+        kwargs = {"noise": noise} if noise is not None else {}
+        chunk = self.policy.predict_action_chunk(dict(inputs), **kwargs)
+        if chunk.ndim != 3 or chunk.shape[1] < self.n_action_steps:
+            raise RuntimeError(
+                f"the base policy returned a chunk of shape {tuple(chunk.shape)}, expected "
+                f"(B, >= {self.n_action_steps}, {self.action_dim})"
+            )
+        return chunk[:, : self.n_action_steps].float()
+
+    def actions(self, normalized: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """Normalized inputs (`normalize`'s) -> normalized base action (B, A) from the per-env chunk queues.
+
+        Sub-envs whose queue is empty get a fresh chunk, in one batched base call over those sub-envs only.
+        """
+        batch_size = normalized[self.state_keys[0]].shape[0]
+        device = normalized[self.state_keys[0]].device
+        self._update_history(normalized, batch_size, device)
+        need = self._chunk_index >= self.n_action_steps
+        if bool(need.any()):
+            rows = need.nonzero().flatten()
+            inputs = {k: v[rows] for k, v in self._history.items()}
+            sub_noise = noise[rows] if noise is not None else None
+            self._chunk[rows] = self._predict_chunk(inputs, sub_noise)
+            self._chunk_index[rows] = 0
+        actions = self._chunk[torch.arange(batch_size, device=device), self._chunk_index]
+        self._chunk_index += 1
+        return actions
+
+    def chunk(self, normalized: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """Normalized inputs -> a fresh normalized chunk (B, n_action_steps, A); the queues are not touched.
+
+        A base that takes an observation history sees the current observation repeated.
+        """
+        inputs = {k: normalized[k] for k in self.input_keys}
+        if self.takes_history:
+            inputs = {k: v.unsqueeze(1).expand(-1, self.n_obs_steps, *v.shape[1:]) for k, v in inputs.items()}
+        return self._predict_chunk(inputs, noise)
