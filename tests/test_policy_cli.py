@@ -37,9 +37,11 @@ def _cli(name: str) -> str:
     return str(path)
 
 
-def _run(cmd: list[str], tmp_path: Path, timeout: int = 300) -> subprocess.CompletedProcess:
+def _run(
+    cmd: list[str], tmp_path: Path, timeout: int = 300, cwd: Path | None = None
+) -> subprocess.CompletedProcess:
     result = subprocess.run(
-        cmd, env=_env(tmp_path), capture_output=True, text=True, timeout=timeout, cwd=tmp_path
+        cmd, env=_env(tmp_path), capture_output=True, text=True, timeout=timeout, cwd=cwd or tmp_path
     )
     assert result.returncode == 0, f"{cmd[0]} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
     return result
@@ -110,7 +112,9 @@ def test_lerobot_train_warm_starts_the_dynamics(trained):
         "policy_postprocessor.json",
     } <= names
     config = json.loads((checkpoint / "config.json").read_text())
-    assert config["type"] == "korr" and config["base_policy_path"] == str(trained["base"].resolve())
+    # The base is recorded relative to the checkpoint (train/checkpoints/000004/pretrained_model -> base).
+    assert config["type"] == "korr" and config["base_policy_path"] == "../../../../base"
+    assert (checkpoint / config["base_policy_path"]).resolve() == trained["base"].resolve()
     assert config["obs_lift_dim"] == 64
 
     from lerobot_korr.policy.modeling_korr import KORRPolicy
@@ -155,6 +159,35 @@ def test_lerobot_eval_runs_two_episodes_on_the_furniture_env(trained):
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2
     assert len(info["per_task"][0]["metrics"]["successes"]) == 2
+
+
+def test_lerobot_eval_of_a_moved_checkpoint_from_another_working_directory(trained, tmp_path):
+    """A checkpoint and its base copied elsewhere together evaluate there, the originals out of reach."""
+    clone = tmp_path / "clone"
+    shutil.copytree(trained["base"], clone / "base")
+    shutil.copytree(trained["out"] / "checkpoints", clone / "train" / "checkpoints", symlinks=True)
+    away = trained["base"].with_name("base_out_of_reach")
+    trained["base"].rename(away)
+    try:
+        _run(
+            [
+                _cli("lerobot-eval"),
+                "--policy.path=train/checkpoints/last/pretrained_model",
+                "--policy.device=cpu",
+                "--env.type=furniture",
+                "--env.task=one_leg",
+                "--env.episode_length=4",
+                "--eval.n_episodes=1",
+                "--eval.batch_size=1",
+                "--eval.use_async_envs=false",
+                f"--output_dir={tmp_path / 'eval'}",
+            ],
+            tmp_path,
+            cwd=clone,
+        )
+    finally:
+        away.rename(trained["base"])
+    assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
 
 
 @pytest.mark.slow

@@ -405,7 +405,7 @@ def test_base_inference_steps_override_and_portable_base_reference(base_dir, mon
     monkeypatch.chdir(base_dir.parent)
     korr = make_korr(Path(base_dir.name), base_num_inference_steps=2)
     assert korr.base.diffusion.num_inference_steps == 2
-    # A relative local base is recorded as an absolute path, so the saved policy loads from anywhere.
+    # In memory a relative local base is its absolute path, whatever the working directory does next.
     assert korr.config.base_policy_path == str(base_dir.resolve())
     assert korr.config.base_policy_revision is None
 
@@ -560,3 +560,80 @@ def test_model_card_metadata_is_valid_yaml_naming_the_local_base(base_dir):
     assert f"**Base policy:** `{korr.config.base_policy_path}` (diffusion, 8-step chunks)" in text
     assert "| policy | success rate (20 episodes) |" in text and "| korr | 75.0% |" in text
     assert "--env.type=furniture --env.task=one_leg" in text and text.rstrip().endswith("3 iterations.")
+
+
+def _clone_layout(root: Path, seed: int = 0) -> Path:
+    """A repo-like folder: a base under policies/, where the korr saves go under results/."""
+    return make_diffusion_base(root / "policies" / "dp_one_leg_low", seed=seed)
+
+
+def test_a_saved_policy_and_its_base_move_together(tmp_path, monkeypatch):
+    import json
+    import shutil
+
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_korr.envs.configs import FurnitureEnvConfig
+
+    base = _clone_layout(tmp_path / "clone_a")
+    korr = make_korr(base, obs_lift_dim=32)
+    perturb_residual(korr)
+    save = tmp_path / "clone_a" / "results" / "one_leg_low" / "korr"
+    korr.save_pretrained(save)
+    # Recorded relative to the save, so it survives a move of the whole tree.
+    reference = json.loads((save / "config.json").read_text())["base_policy_path"]
+    assert reference == "../../../policies/dp_one_leg_low"
+    assert korr.config.base_policy_path == str(base.resolve())  # the live policy is untouched
+    obs = random_observation(3, seed=4)
+    torch.manual_seed(0)
+    expected = korr.select_action(obs)
+
+    shutil.move(tmp_path / "clone_a", tmp_path / "elsewhere" / "clone_b")
+    moved = tmp_path / "elsewhere" / "clone_b" / "results" / "one_leg_low" / "korr"
+    # A decoy base where the same reference points from the working directory: it must not be picked up.
+    _clone_layout(tmp_path / "decoy", seed=1)
+    cwd = tmp_path / "decoy" / "a" / "b" / "c"
+    cwd.mkdir(parents=True)
+    monkeypatch.chdir(cwd)
+    loaded = KORRPolicy.from_pretrained(moved)
+    assert loaded.base_dir == (tmp_path / "elsewhere" / "clone_b" / "policies" / "dp_one_leg_low").resolve()
+    torch.manual_seed(0)
+    assert torch.equal(loaded.select_action(obs), expected)
+    # LeRobot's CLIs read the config themselves and set `pretrained_path`; the reference follows the save.
+    cfg = PreTrainedConfig.from_pretrained(moved)
+    cfg.pretrained_path = moved
+    evaluated = make_policy(cfg, env_cfg=FurnitureEnvConfig())
+    torch.manual_seed(0)
+    assert torch.equal(evaluated.select_action(obs), expected)
+    # Saved again from the new place, the reference is still the relative one.
+    loaded.save_pretrained(moved.parent / "korr_again")
+    again = json.loads((moved.parent / "korr_again" / "config.json").read_text())["base_policy_path"]
+    assert again == reference
+
+
+def test_a_save_moved_without_its_base_names_where_it_looked(tmp_path):
+    import shutil
+
+    base = _clone_layout(tmp_path / "clone")
+    save = tmp_path / "clone" / "results" / "korr"
+    make_korr(base, obs_lift_dim=32).save_pretrained(save)
+    moved = tmp_path / "other_clone" / "results" / "korr"
+    shutil.move(save, moved)
+    with pytest.raises(ValueError, match="does not exist") as error:
+        KORRPolicy.from_pretrained(moved)
+    looked_in = (tmp_path / "other_clone" / "policies" / "dp_one_leg_low").resolve()
+    assert f"looked in {looked_in} (relative to the korr save {moved.resolve()})" in str(error.value)
+
+
+def test_a_base_inside_the_save_folder_and_a_config_given_by_a_training_run(tmp_path, monkeypatch):
+    import json
+
+    save = tmp_path / "korr"
+    base = make_diffusion_base(save / "dp")
+    make_korr(base, obs_lift_dim=32).save_pretrained(save)
+    assert json.loads((save / "config.json").read_text())["base_policy_path"] == "./dp"
+    # A config handed over without `pretrained_path` (a training run's own) keeps working-directory paths.
+    monkeypatch.chdir(tmp_path)
+    run_config = KORRConfig(base_policy_path="korr/dp", device="cpu", obs_lift_dim=32)
+    assert KORRPolicy.from_pretrained(save, config=run_config).base_dir == base.resolve()

@@ -1,7 +1,10 @@
 """The frozen base policy of `korr`: finding a LeRobot chunking checkpoint, loading it, and running it.
 
 Finding a base (`find_base`): a reference is a local checkpoint folder, a Hub repo id (pinned to the commit it
-was loaded at), or, for a `korr` save made with `embed_base=True`, the copy under `<save>/base/`.
+was loaded at), or, for a `korr` save made with `embed_base=True`, the copy under `<save>/base/`. A saved
+`korr` policy records a local base relative to its own folder (`portable_reference`, e.g.
+`../../policies/dp_one_leg_low`), and a relative reference read from a save is resolved against that save's
+folder, never the working directory, so a save and its base can move together (a clone, another machine).
 
 Running a base (`FrozenBase`): the checkpoint is loaded with LeRobot's own factory and saved processors,
 frozen, and stepped per sub-env: each sub-env has its own chunk queue and observation history, a sub-env
@@ -20,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import huggingface_hub.constants as hub_constants
 import torch
 from huggingface_hub import snapshot_download
 from huggingface_hub.constants import CONFIG_NAME, SAFETENSORS_SINGLE_FILE
@@ -108,12 +112,31 @@ def _looks_like_local_path(reference: str) -> bool:
     )
 
 
+def _local_candidate(reference: str, anchor: Path | None) -> Path:
+    path = Path(reference).expanduser()
+    return anchor / path if anchor is not None and not path.is_absolute() else path
+
+
+def _where(reference: str, candidate: Path, anchor: Path | None) -> str:
+    """Where a local reference was looked for, for error messages."""
+    if Path(reference).expanduser().is_absolute():
+        return str(candidate)
+    if anchor is not None:
+        return f"{candidate.resolve()} (relative to the korr save {anchor})"
+    return f"{candidate.resolve()} (relative to the working directory)"
+
+
 def find_base(
-    reference: str, revision: str | None = None, *, embedded: str | Path | None = None
+    reference: str,
+    revision: str | None = None,
+    *,
+    relative_to: str | Path | None = None,
+    embedded: str | Path | None = None,
 ) -> BaseSource:
     """Resolve a base reference to a checked local checkpoint folder.
 
-    reference: a local folder or a Hub repo id.
+    reference: a local folder or a Hub repo id. A relative folder is taken relative to `relative_to` (the
+        folder of the `korr` save the reference was read from) when given, else to the working directory.
     revision: the Hub revision to fetch; the commit it resolves to is returned, so it can be pinned.
         Ignored for local folders.
     embedded: the copy of the base a `korr` save made with `embed_base=True` carries; it is loaded instead
@@ -122,26 +145,33 @@ def find_base(
     A Hub repo is fetched with `snapshot_download` (which honours `HF_HUB_OFFLINE=1` by serving the cache);
     the snapshot directory is named after the commit, which is what gets pinned.
     """
+    anchor = Path(relative_to).resolve() if relative_to is not None else None
+    candidate = _local_candidate(reference, anchor)
     if embedded is not None:
         directory = Path(embedded)
         _check_checkpoint_dir(directory, f"{reference} (embedded copy)")
-        return BaseSource(directory=directory, reference=reference, revision=revision, embedded=True)
-    local = Path(reference).expanduser()
-    if local.is_dir():
-        _check_checkpoint_dir(local, reference)
-        resolved = local.resolve()
+        local = revision is None and _looks_like_local_path(reference)
+        provenance = str(candidate.resolve()) if local else reference
+        return BaseSource(directory=directory, reference=provenance, revision=revision, embedded=True)
+    if candidate.is_dir():
+        _check_checkpoint_dir(candidate, reference)
+        resolved = candidate.resolve()
         return BaseSource(directory=resolved, reference=str(resolved), revision=None)
-    if local.exists():
+    if candidate.exists():
         raise BaseCheckpointError(
-            f"base_policy_path {reference!r} is a file, not a LeRobot checkpoint directory"
+            f"base_policy_path {reference!r} is a file, not a LeRobot checkpoint directory "
+            f"({_where(reference, candidate, anchor)})"
         )
     if _looks_like_local_path(reference):
-        raise BaseCheckpointError(f"base_policy_path {reference!r} does not exist")
+        raise BaseCheckpointError(
+            f"base_policy_path {reference!r} does not exist: looked in {_where(reference, candidate, anchor)}"
+        )
     try:
         validate_repo_id(reference)
     except HFValidationError as e:
         raise BaseCheckpointError(
-            f"base_policy_path {reference!r} is neither an existing directory nor a valid Hub repo id"
+            f"base_policy_path {reference!r} is neither an existing directory nor a valid Hub repo id "
+            f"(looked in {_where(reference, candidate, anchor)})"
         ) from e
     try:
         snapshot = Path(
@@ -154,8 +184,10 @@ def find_base(
     except (RepositoryNotFoundError, RevisionNotFoundError, EntryNotFoundError, LocalEntryNotFoundError) as e:
         where = f"{reference}@{revision}" if revision else reference
         raise BaseCheckpointError(
-            f"base policy {where!r} is not a local directory and could not be fetched from the Hub "
-            f"(offline={os.environ.get('HF_HUB_OFFLINE', '0')}): {e}"
+            f"base policy {where!r} is not a local directory "
+            f"(looked in {_where(reference, candidate, anchor)}) and could not be fetched from the Hub "
+            f"(endpoint {hub_constants.ENDPOINT}, "
+            f"cache {hub_constants.HF_HUB_CACHE}, offline={hub_constants.HF_HUB_OFFLINE}): {e}"
         ) from e
     except HfHubHTTPError as e:
         raise BaseCheckpointError(f"fetching base policy {reference!r} from the Hub failed: {e}") from e
@@ -172,6 +204,22 @@ def embedded_base_dir(korr_dir: Path, what: str) -> Path:
             f"{what} was saved with embed_base=True but has no {EMBEDDED_BASE_DIR}/ directory"
         )
     return embedded
+
+
+def portable_reference(reference: str, save_directory: str | Path) -> str:
+    """The base reference to write into a `korr` save in `save_directory`.
+
+    An absolute local folder becomes a path relative to the save (`./base`, `../../policies/dp`), so a save
+    and its base can move together; Hub repo ids (and anything else) are kept as they are.
+    """
+    path = Path(reference)
+    if not path.is_absolute():
+        return reference
+    try:
+        relative = Path(os.path.relpath(path.resolve(), Path(save_directory).resolve())).as_posix()
+    except ValueError:  # no relative path between them (different drives on Windows)
+        return reference
+    return relative if relative.startswith("../") or relative == ".." else f"./{relative}"
 
 
 def _check_checkpoint_dir(directory: Path, reference: str) -> None:

@@ -132,7 +132,8 @@ def push_to_hub(
     repo_id = api.create_repo(repo_id=repo_id, private=private, exist_ok=True).repo_id
     with TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
         folder = Path(tmp) / "korr"
-        policy.save_pretrained(folder)
+        with policy.recording_base_for_upload():
+            policy.save_pretrained(folder)
         make_model_card(policy, **(card_kwargs or {})).save(str(folder / "README.md"))
         return api.upload_folder(
             repo_id=repo_id,

@@ -25,6 +25,8 @@ class KORRConfig(PreTrainedConfig):
     Base policy:
         base_policy_path: Hub repo id or local directory of a LeRobot chunking-policy checkpoint
             (`config.json`, `model.safetensors`, `policy_preprocessor.json`, `policy_postprocessor.json`).
+            A save writes a local directory relative to its own folder, and a relative directory in a saved
+            config is resolved against that folder; elsewhere it is relative to the working directory.
         base_policy_revision: Hub revision of the base. Resolved to a commit hash when the base is loaded,
             so a saved `korr` checkpoint always pins the exact base it was refined on. Ignored for local dirs.
         base_num_inference_steps: overrides the base's diffusion `num_inference_steps` (speed knob);

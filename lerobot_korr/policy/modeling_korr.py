@@ -54,17 +54,22 @@ LeRobot behaviour
 pre/post-processors only rename, batch and move devices; normalization is the base's). `forward` trains the
 dynamics offline on (x_t, a_t, x_{t+1}) demonstration transitions, so stock `lerobot-train` warm-starts it.
 `save_pretrained` writes only the residual, critic and dynamics weights plus the config, which references
-the base (a Hub base pinned to a commit); loading rebuilds the base from that reference (from the cache
-under `HF_HUB_OFFLINE=1`). With `embed_base=True` a copy of the base is saved under `base/` and used
-instead. `push_to_hub(repo_id, card_kwargs={"env_type", "task", "success_rates", "n_episodes"})` uploads
-that plus a model card (`make_model_card`) naming the base, the env and task and the success rates.
+the base: a Hub base by repo id pinned to a commit, a local base by its path relative to the save folder
+(so a save and its base move together); loading rebuilds the base from that reference (a relative one
+resolved against the save folder, never the working directory; a Hub one from the cache under
+`HF_HUB_OFFLINE=1`). With `embed_base=True` a copy of the base is saved under `base/` and used instead.
+`push_to_hub(repo_id, card_kwargs={"env_type", "task", "success_rates", "n_episodes"})` uploads that plus a
+model card (`make_model_card`) naming the base, the env and task and the success rates; an upload records
+a local base by its absolute path, since nothing sits beside a Hub copy.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 import shutil
 from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -87,6 +92,7 @@ from .base import (
     check_safetensors_file,
     embedded_base_dir,
     find_base,
+    portable_reference,
 )
 from .configuration_korr import KORRConfig
 from .processor_korr import make_korr_pre_post_processors
@@ -136,8 +142,16 @@ class KORRPolicy(PreTrainedPolicy):
     config_class = KORRConfig
     name = "korr"
 
-    def __init__(self, config: KORRConfig, *, embedded_base: str | Path | None = None, **kwargs: Any) -> None:
-        """`embedded_base`: the base copy of an `embed_base=True` save (`from_pretrained` passes it)."""
+    def __init__(
+        self,
+        config: KORRConfig,
+        *,
+        base_relative_to: str | Path | None = None,
+        embedded_base: str | Path | None = None,
+        **kwargs: Any,
+    ) -> None:
+        """`from_pretrained` passes `base_relative_to`, the save folder a relative base reference was read
+        from, and `embedded_base`, the base copy of an `embed_base=True` save."""
         super().__init__(config)
         self.config: KORRConfig = config
         if not config.base_policy_path:
@@ -149,10 +163,11 @@ class KORRPolicy(PreTrainedPolicy):
         source = find_base(
             str(config.base_policy_path),
             config.base_policy_revision,
+            relative_to=base_relative_to,
             embedded=embedded_base,
         )
-        # A local base is recorded as an absolute path, so the saved policy loads from any working directory;
-        # a Hub base is pinned to the commit it was loaded at.
+        # In memory a local base is its absolute path (a save writes it relative to itself) and a Hub base is
+        # pinned to the commit it was loaded at.
         config.base_policy_path = source.reference
         config.base_policy_revision = source.revision
         self.base_source: BaseSource = source
@@ -169,6 +184,7 @@ class KORRPolicy(PreTrainedPolicy):
         self.residual = KORRResidual(config, self.state_dim, self.action_dim)
         self.register_state_dict_post_hook(_flatten_state_names)
         self.register_load_state_dict_pre_hook(_nest_state_names)
+        self._upload = False
         self.reset()
 
     # ------------------------------------------------------------------ the parts
@@ -378,11 +394,29 @@ class KORRPolicy(PreTrainedPolicy):
         source = self.residual.state_dict() if state_dict is None else state_dict
         return {k: v.detach().contiguous().cpu() for k, v in source.items() if not k.startswith("base.")}
 
+    def _saved_base_reference(self, save_directory: Path) -> str:
+        if self._upload:
+            # A Hub copy has nothing beside it: a local base keeps its absolute path.
+            return str(self.config.base_policy_path)
+        return portable_reference(str(self.config.base_policy_path), save_directory)
+
+    @contextmanager
+    def recording_base_for_upload(self) -> Iterator[None]:
+        """Saves inside this context are for a Hub upload (see `_saved_base_reference`)."""
+        self._upload = True
+        try:
+            yield
+        finally:
+            self._upload = False
+
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
-        """Write the config (with the pinned base reference), the korr weights (no base) and processors."""
+        """Write the config (with the portable base reference), the korr weights (no base) and processors."""
         save_directory = Path(save_directory)
-        self.config._save_pretrained(save_directory)
-        reference, revision = str(self.config.base_policy_path), self.config.base_policy_revision
+        reference = self._saved_base_reference(save_directory)
+        saved_config = copy.copy(self.config)
+        saved_config.base_policy_path = reference
+        saved_config._save_pretrained(save_directory)
+        revision = self.config.base_policy_revision
         save_file(
             self._own_state_dict(state_dict),
             str(save_directory / SAFETENSORS_SINGLE_FILE),
@@ -402,7 +436,12 @@ class KORRPolicy(PreTrainedPolicy):
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: str | Path, **kwargs: Any) -> KORRPolicy:
-        """Load a korr policy; its base is rebuilt from the (pinned) reference in its config."""
+        """Load a korr policy; its base is rebuilt from the reference in its config.
+
+        A relative base reference is resolved against the save's folder when the config is the save's own
+        (read here, or by LeRobot's CLIs, which set `config.pretrained_path`); a config passed without a
+        `pretrained_path` (a training run's) keeps its references relative to the working directory.
+        """
         model_id = str(pretrained_name_or_path)
         hub_kwargs = {k: kwargs[k] for k in _HUB_KWARGS if kwargs.get(k) is not None}
         if os.path.isdir(model_id):
@@ -417,9 +456,12 @@ class KORRPolicy(PreTrainedPolicy):
         check_safetensors_file(weights, "korr policy weights")
         save_dir = weights.parent  # the local folder, or the Hub snapshot the files came from
         config = kwargs.pop("config", None)
+        own_config = config is None or config.pretrained_path is not None
         if config is None:
             config_kwargs = {k: v for k, v in kwargs.items() if k in _CONFIG_KWARGS}
             config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **config_kwargs)
+        if own_config:
+            kwargs["base_relative_to"] = save_dir
         if getattr(config, "embed_base", False):
             if not os.path.isdir(model_id):
                 save_dir = Path(
@@ -488,6 +530,11 @@ class KORRPolicy(PreTrainedPolicy):
             task=getattr(env, "task", None),
             dataset_repo_id=dataset_repo_id,
         )
+
+    def push_model_to_hub(self, cfg: Any, *args: Any, **kwargs: Any) -> None:
+        """`lerobot-train`'s push (`--policy.push_to_hub=true`), saving as for any upload."""
+        with self.recording_base_for_upload():
+            super().push_model_to_hub(cfg, *args, **kwargs)
 
     def push_to_hub(
         self,
