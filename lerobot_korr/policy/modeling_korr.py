@@ -502,17 +502,13 @@ class KORRPolicy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------ the Hub
 
-    def make_model_card(
-        self,
-        env_type: str | None = None,
-        task: str | None = None,
-        success_rates: dict[str, float] | None = None,
-        n_episodes: int | None = None,
-        dataset_repo_id: str | None = None,
-        notes: str | None = None,
-    ) -> ModelCard:
-        """A model card naming the base (pinned), the env and task, and the measured success rates."""
-        return card.make_model_card(self, env_type, task, success_rates, n_episodes, dataset_repo_id, notes)
+    def make_model_card(self, *args: Any, **kwargs: Any) -> ModelCard:
+        """A model card naming the base (pinned), the env and task, and the measured success rates.
+
+        Arguments are `card.make_model_card`'s: env_type, task, success_rates, n_episodes, dataset_repo_id,
+        notes.
+        """
+        return card.make_model_card(self, *args, **kwargs)
 
     def generate_model_card(
         self,
@@ -536,34 +532,11 @@ class KORRPolicy(PreTrainedPolicy):
         with self.recording_base_for_upload():
             super().push_model_to_hub(cfg, *args, **kwargs)
 
-    def push_to_hub(
-        self,
-        repo_id: str,
-        *,
-        commit_message: str | None = None,
-        private: bool | None = None,
-        token: str | None = None,
-        branch: str | None = None,
-        create_pr: bool | None = None,
-        allow_patterns: list[str] | str | None = None,
-        ignore_patterns: list[str] | str | None = None,
-        delete_patterns: list[str] | str | None = None,
-        card_kwargs: dict[str, Any] | None = None,
-    ) -> str:
+    def push_to_hub(self, repo_id: str, **kwargs: Any) -> str:
         """Upload the korr checkpoint (config, weights, processors) and a model card in one commit.
 
-        `card_kwargs` are `make_model_card`'s: env_type, task, success_rates, n_episodes, dataset_repo_id.
+        Keywords are `card.push_to_hub`'s (`commit_message`, `private`, `token`, `branch`, `create_pr`,
+        `allow_patterns`, `ignore_patterns`, `delete_patterns`, `card_kwargs`); `card_kwargs` are
+        `make_model_card`'s: env_type, task, success_rates, n_episodes, dataset_repo_id, notes.
         """
-        return card.push_to_hub(
-            self,
-            repo_id,
-            commit_message=commit_message,
-            private=private,
-            token=token,
-            branch=branch,
-            create_pr=create_pr,
-            allow_patterns=allow_patterns,
-            ignore_patterns=ignore_patterns,
-            delete_patterns=delete_patterns,
-            card_kwargs=card_kwargs,
-        )
+        return card.push_to_hub(self, repo_id, **kwargs)
