@@ -100,6 +100,8 @@ def _config_record(cfg: TrainBaseConfig) -> dict:
     record = json.loads(json.dumps(draccus.encode(cfg), default=str))
     for key in ("resume", "save_freq", "log_freq", "torch_num_threads", "output_dir"):
         record.pop(key, None)
+    # LeRobot picks the video decoder from what is installed; a low-dimensional run never decodes video.
+    record.get("dataset", {}).pop("video_backend", None)
     return record
 
 
