@@ -16,6 +16,13 @@ from lerobot_korr.imitation.ema import EMA
 from lerobot_korr.imitation.frames import EpochSampler, InMemoryFrames
 
 REPO_ID = "local/korr_synthetic"
+# The tiny U-Net of `_cfg`, as command-line flags for the CLI tests.
+TINY_UNET_FLAGS = [
+    "--policy.down_dims=[16,32]",
+    "--policy.diffusion_step_embed_dim=16",
+    "--policy.n_groups=4",
+    "--policy.kernel_size=3",
+]
 
 
 @pytest.fixture(scope="module")
@@ -205,10 +212,7 @@ def test_checkpoint_is_what_lerobot_train_writes(dataset_root: Path, tmp_path: P
         "--policy.push_to_hub=false",
         f"--dataset.repo_id={REPO_ID}",
         f"--dataset.root={dataset_root}",
-        "--policy.down_dims=[16,32]",
-        "--policy.diffusion_step_embed_dim=16",
-        "--policy.n_groups=4",
-        "--policy.kernel_size=3",
+        *TINY_UNET_FLAGS,
         "--policy.n_obs_steps=2",
         "--policy.horizon=16",
         "--policy.n_action_steps=8",
@@ -252,10 +256,7 @@ def test_sigterm_saves_a_checkpoint_that_resumes(dataset_root: Path, tmp_path: P
         str(Path(sys.executable).with_name("lerobot-korr-train-base")),
         f"--dataset.repo_id={REPO_ID}",
         f"--dataset.root={dataset_root}",
-        "--policy.down_dims=[16,32]",
-        "--policy.diffusion_step_embed_dim=16",
-        "--policy.n_groups=4",
-        "--policy.kernel_size=3",
+        *TINY_UNET_FLAGS,
         "--steps=100000",
         "--batch_size=4",
         "--save_freq=100000",

@@ -29,19 +29,14 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
 
 def git_revision(path: Path | str = ".") -> str:
     """The checkout's commit, with `+dirty` when tracked files differ from it; `unknown` outside git."""
+
+    def git(*args: str) -> str:
+        out = subprocess.run(["git", "-C", str(path), *args], capture_output=True, text=True, check=True)
+        return out.stdout.strip()
+
     try:
-        rev = subprocess.run(
-            ["git", "-C", str(path), "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(path), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
+        rev = git("rev-parse", "--short", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return rev + ("+dirty" if dirty else "")
