@@ -16,6 +16,13 @@ from lerobot_korr.imitation.ema import EMA
 from lerobot_korr.imitation.frames import EpochSampler, InMemoryFrames
 
 REPO_ID = "local/korr_synthetic"
+# The tiny U-Net of `_cfg`, as command-line flags for the CLI tests.
+TINY_UNET_FLAGS = [
+    "--policy.down_dims=[16,32]",
+    "--policy.diffusion_step_embed_dim=16",
+    "--policy.n_groups=4",
+    "--policy.kernel_size=3",
+]
 
 
 @pytest.fixture(scope="module")
@@ -205,10 +212,7 @@ def test_checkpoint_is_what_lerobot_train_writes(dataset_root: Path, tmp_path: P
         "--policy.push_to_hub=false",
         f"--dataset.repo_id={REPO_ID}",
         f"--dataset.root={dataset_root}",
-        "--policy.down_dims=[16,32]",
-        "--policy.diffusion_step_embed_dim=16",
-        "--policy.n_groups=4",
-        "--policy.kernel_size=3",
+        *TINY_UNET_FLAGS,
         "--policy.n_obs_steps=2",
         "--policy.horizon=16",
         "--policy.n_action_steps=8",
@@ -240,3 +244,36 @@ def test_checkpoint_is_what_lerobot_train_writes(dataset_root: Path, tmp_path: P
     }
     train_cfg = json.loads((ours / "train_config.json").read_text())
     assert train_cfg["dataset"]["repo_id"] == REPO_ID and train_cfg["steps"] == 2
+
+
+def test_sigterm_saves_a_checkpoint_that_resumes(dataset_root: Path, tmp_path: Path) -> None:
+    """A run ended by SIGTERM (or a background run's ignored-SIGINT Ctrl-C) saves where it stopped."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    cmd = [
+        str(Path(sys.executable).with_name("lerobot-korr-train-base")),
+        f"--dataset.repo_id={REPO_ID}",
+        f"--dataset.root={dataset_root}",
+        *TINY_UNET_FLAGS,
+        "--steps=100000",
+        "--batch_size=4",
+        "--save_freq=100000",
+        "--log_freq=1",
+        f"--output_dir={out}",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    metrics = out / "metrics.jsonl"
+    deadline = time.monotonic() + 300
+    while not (metrics.exists() and metrics.read_text().count("\n") >= 3):
+        assert proc.poll() is None, proc.stderr.read()[-2000:]
+        assert time.monotonic() < deadline, "training never started"
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=120)
+    last = out / "checkpoints/last"
+    assert last.is_symlink()
+    saved_step = json.loads((last / "training_state/training_step.json").read_text())["step"]
+    assert saved_step >= 3
+    assert not list((out / "checkpoints").glob(".*tmp"))  # no half-written checkpoint left behind
