@@ -211,6 +211,19 @@ def test_killed_rank_ends_the_job_and_the_run_resumes_as_if_uninterrupted(tmp_pa
     w_full, w_resumed = _weights(full), _weights(killed)
     assert w_full.keys() == w_resumed.keys() and all(torch.equal(w_full[k], w_resumed[k]) for k in w_full)
 
+    # One process may continue a two-process run: same envs and update, fresh random streams, said so.
+    single = subprocess.run(
+        [sys.executable, "-m", "lerobot_korr.scripts.train_ppo"]
+        + _train_args(base_dir, full, "--num_iterations=6", "--resume=true"),
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert single.returncode == 0, single.stderr[-4000:]
+    assert "written by 2 processes, this run has 1" in single.stderr
+    assert [r["iteration"] for r in _rows(full)] == [0, 1, 2, 3, 4, 5, 6]
+
 
 def _launch_by_hand(args_of_rank: list[list[str]], timeout: float = 180) -> list[subprocess.CompletedProcess]:
     port = free_port()
