@@ -262,6 +262,23 @@ def test_ranks_started_with_different_configs_are_refused_naming_the_field(tmp_p
     assert not run.exists()
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks a machine without a GPU")
+def test_a_process_group_for_an_absent_gpu_is_refused_instead_of_training_alone():
+    # (The CLI never gets here: LeRobot's policy config falls back to the CPU when CUDA is absent.)
+    code = "from lerobot_korr.rl.distributed import Distributed; Distributed.from_environment('cuda', 20)"
+    port = free_port()
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code], env=_rank_env(r, port), stderr=subprocess.PIPE, text=True
+        )
+        for r in (0, 1)
+    ]
+    for p in procs:
+        _, stderr = p.communicate(timeout=120)
+        assert p.returncode != 0
+        assert "The launcher started 2 processes but accelerate set up 1" in stderr, stderr[-3000:]
+
+
 @pytest.mark.slow
 def test_a_hung_rank_is_named_after_the_timeout(tmp_path, base_dir):
     run = tmp_path / "run"

@@ -105,6 +105,14 @@ class Distributed:
 
         timeout = dt.timedelta(seconds=timeout_s)
         state = PartialState(cpu=torch.device(device).type == "cpu", timeout=timeout)
+        expected = int(os.environ["WORLD_SIZE"])
+        if state.num_processes != expected:
+            # E.g. --policy.device=cuda where no GPU is visible: each process would train alone, all of
+            # them in the same run directory.
+            raise ValueError(
+                f"The launcher started {expected} processes but accelerate set up {state.num_processes} for "
+                f"device {device!r} ({state.distributed_type}); is that device available on this machine?"
+            )
         control = tdist.new_group(backend="gloo", timeout=timeout)
         try:
             store = tdist.distributed_c10d._get_default_store()
