@@ -8,7 +8,9 @@ residual (Koopman dynamics, the paper's defaults except the residual scale) must
 success rate on the fixed evaluation seeds well above the broken base's within ~3 minutes of PPO on 2 CPU
 cores (measured: 3% -> 50% after 20 iterations, i.e. back to the unbroken base's ~50%). With 16 envs per
 iteration instead of 32 the same budget reached only ~20-30%: the sparse-reward gradient needs the batch.
-The same run over two trainer processes (16 envs each, launched with torchrun) must learn as well.
+The same run over two trainer processes (16 envs each, launched with torchrun) must learn as well: in
+one run of both (loaded 2-core VM, 15 min together) one process went 3% -> 44% by iteration 40 and two
+processes 3% -> 47% from iteration 20 on.
 """
 
 import json
