@@ -21,6 +21,7 @@ of the update and the per-step synchronization (the stop poll) as a share of the
     python benchmarks/bench_train.py --base-path outputs/dp/pretrained_model --num-envs 16 --steps 200
     python benchmarks/bench_train.py --json results/bench_train.json
     python benchmarks/bench_train.py --processes 1 2 --iterations 3
+    python benchmarks/bench_train.py --base-size paper --count-flops  # FLOPs per env step, no timing
 
 Without --base-path a randomly initialized diffusion base is built in a temp dir (weights don't change the
 cost). "small": down_dims (64, 128), horizon 16, 8 inference steps; "paper": down_dims (256, 512, 1024),
@@ -259,6 +260,34 @@ def measure_processes(args: argparse.Namespace) -> None:
         args.json.write_text(json.dumps({"cores": cores, "base": base, "runs": results}, indent=2))
 
 
+def count_flops(args: argparse.Namespace) -> None:
+    """Floating-point operations per env step of the policy (base chunk + residual), counted by torch's
+    FlopCounterMode over one chunk of executed steps: the basis of the README's GPU estimate."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from lerobot_korr.policy.configuration_korr import KORRConfig
+    from lerobot_korr.policy.modeling_korr import KORRPolicy
+    from lerobot_korr.rl.rollout import policy_step
+
+    with tempfile.TemporaryDirectory() as tmp:
+        base_path = args.base_path
+        if base_path is None:
+            from policy_fixtures import make_diffusion_base
+
+            base_path = make_diffusion_base(Path(tmp) / "base", n_action_steps=8, **BASES[args.base_size])
+        policy = KORRPolicy(KORRConfig(device="cpu", base_policy_path=str(base_path)))
+        policy.eval()
+        n, steps = args.num_envs, policy.n_action_steps
+        batch = {"observation.state": torch.randn(n, 16), "observation.environment_state": torch.randn(n, 42)}
+        policy.reset()
+        with FlopCounterMode(display=False) as counter:
+            for _ in range(steps):  # one base inference, then the chunk's executed steps
+                policy_step(policy, batch, deterministic=False)
+    base = str(args.base_path) if args.base_path else f"random diffusion ({args.base_size})"
+    per_step = counter.get_total_flops() / (steps * n)
+    print(f"{per_step / 1e9:.3f} GFLOP per env step ({base}, {steps}-step chunks, batch {n})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -285,6 +314,7 @@ def main() -> None:
         help="measure the loop over these trainer process counts",
     )
     parser.add_argument("--iterations", type=int, default=2, help="timed iterations per process count")
+    parser.add_argument("--count-flops", action="store_true", help="print the policy's FLOPs per env step")
     parser.add_argument("--worker-out", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
 
@@ -294,6 +324,8 @@ def main() -> None:
         return run_rank(args)
     if args.processes is not None:
         return measure_processes(args)
+    if args.count_flops:
+        return count_flops(args)
     from lerobot_korr.envs import FurnitureEnvConfig, make_vector_env
     from lerobot_korr.policy.configuration_korr import KORRConfig
     from lerobot_korr.policy.modeling_korr import KORRPolicy
