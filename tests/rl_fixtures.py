@@ -333,3 +333,25 @@ def tiny_policy_args(base_dir: Path) -> list[str]:
         "--policy.actor_hidden_size=32",
         "--policy.critic_hidden_size=32",
     ]
+
+
+# Per-iteration metrics that measure the machine (time, memory), not the run: they differ between two
+# otherwise identical runs.
+MEASURED_KEYS = {
+    "time_s",
+    "rollout_s",
+    "update_s",
+    "rollout_sps",
+    "sps",
+    "eval/time_s",
+    "memory/trainer_rss_mb",
+    "memory/workers_rss_mb",
+}
+
+
+def metric_rows(run_dir: Path) -> list[dict[str, Any]]:
+    """The run's metrics.jsonl rows without the machine-measured keys."""
+    import json
+
+    lines = (Path(run_dir) / "metrics.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(line).items() if k not in MEASURED_KEYS} for line in lines if line]

@@ -11,14 +11,13 @@ from pathlib import Path
 
 import draccus
 import pytest
-from rl_fixtures import make_tiny_base, tiny_policy_args, wait_for_checkpoint
+from rl_fixtures import make_tiny_base, metric_rows, tiny_policy_args, wait_for_checkpoint
 
 import lerobot_korr  # noqa: F401  (registers the furniture env and the korr policy)
 from lerobot_korr.rl.config import KORRTrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
 REFINED_REPO = "korr-test/rl-refined"
-TIMING_KEYS = {"time_s", "rollout_s", "update_s", "rollout_sps", "sps", "eval/time_s"}
 
 
 @pytest.fixture(scope="module")
@@ -73,11 +72,6 @@ def hub():
         yield server
 
 
-def _rows(run: Path) -> list[dict]:
-    lines = (run / "metrics.jsonl").read_text().splitlines()
-    return [{k: v for k, v in json.loads(line).items() if k not in TIMING_KEYS} for line in lines if line]
-
-
 @pytest.mark.parametrize("path", sorted((REPO / "configs" / "train").glob("*.yaml")), ids=lambda p: p.name)
 def test_config_files_parse(path):
     cfg = draccus.parse(
@@ -109,7 +103,7 @@ def test_train_push_ctrl_c_resume_and_refused_shape_change(tmp_path, base_dir, h
     assert os.readlink(ckpt) == "000005"
     assert (ckpt / "pretrained_model" / "model.safetensors").is_file()
     assert (full / "training_curve.png").is_file() and (full / "best" / "eval_info.json").is_file()
-    assert [r["iteration"] for r in _rows(full)] == [0, 1, 2, 3, 4, 5]
+    assert [r["iteration"] for r in metric_rows(full)] == [0, 1, 2, 3, 4, 5]
 
     # The pushed best policy runs under stock `lerobot-eval --policy.path=<repo>`.
     eval_dir = tmp_path / "eval"
@@ -159,7 +153,7 @@ def test_train_push_ctrl_c_resume_and_refused_shape_change(tmp_path, base_dir, h
         timeout=240,
     )
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert _rows(killed) == _rows(full)
+    assert metric_rows(killed) == metric_rows(full)
 
     # Continuing it with another dynamics model would not fit the saved weights: refused, naming the field.
     changed = subprocess.run(

@@ -16,11 +16,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from rl_fixtures import free_port, make_tiny_base, tiny_policy_args, wait_for_checkpoint
+from rl_fixtures import free_port, make_tiny_base, metric_rows, tiny_policy_args, wait_for_checkpoint
 from safetensors.torch import load_file
 
 REPO = Path(__file__).resolve().parents[1]
-TIMING_KEYS = {"time_s", "rollout_s", "update_s", "rollout_sps", "sps", "eval/time_s"}
 
 
 @pytest.fixture(scope="module")
@@ -100,11 +99,6 @@ def _accelerate_launch(port: int) -> list[str]:
     ]
 
 
-def _rows(run: Path) -> list[dict]:
-    lines = (run / "metrics.jsonl").read_text().splitlines()
-    return [{k: v for k, v in json.loads(line).items() if k not in TIMING_KEYS} for line in lines if line]
-
-
 def _weights(run: Path) -> dict[str, torch.Tensor]:
     return load_file(run / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
 
@@ -169,7 +163,7 @@ def test_killed_rank_ends_the_job_and_the_run_resumes_as_if_uninterrupted(tmp_pa
         timeout=300,
     )
     assert done.returncode == 0, done.stderr[-4000:]
-    assert [r["iteration"] for r in _rows(full)] == [0, 1, 2, 3, 4, 5]
+    assert [r["iteration"] for r in metric_rows(full)] == [0, 1, 2, 3, 4, 5]
     assert (
         json.loads((full / "checkpoints" / "last" / "training_state" / "training_state.json").read_text())[
             "world_size"
@@ -207,7 +201,7 @@ def test_killed_rank_ends_the_job_and_the_run_resumes_as_if_uninterrupted(tmp_pa
         timeout=300,
     )
     assert resumed.returncode == 0, resumed.stderr[-4000:]
-    assert _rows(killed) == _rows(full)
+    assert metric_rows(killed) == metric_rows(full)
     w_full, w_resumed = _weights(full), _weights(killed)
     assert w_full.keys() == w_resumed.keys() and all(torch.equal(w_full[k], w_resumed[k]) for k in w_full)
 
@@ -222,7 +216,7 @@ def test_killed_rank_ends_the_job_and_the_run_resumes_as_if_uninterrupted(tmp_pa
     )
     assert single.returncode == 0, single.stderr[-4000:]
     assert "written by 2 processes, this run has 1" in single.stderr
-    assert [r["iteration"] for r in _rows(full)] == [0, 1, 2, 3, 4, 5, 6]
+    assert [r["iteration"] for r in metric_rows(full)] == [0, 1, 2, 3, 4, 5, 6]
 
 
 def _launch_by_hand(args_of_rank: list[list[str]], timeout: float = 180) -> list[subprocess.CompletedProcess]:
@@ -334,7 +328,7 @@ def test_ctrl_c_stops_every_rank_at_the_same_step_and_the_run_resumes(tmp_path, 
     assert "RankFailure" not in stderr and "Traceback" not in stderr, stderr[-4000:]
     stopped_at = int(os.readlink(run / "checkpoints" / "last"))
     assert 1 <= stopped_at < 40
-    assert [r["iteration"] for r in _rows(run)][-1] >= stopped_at
+    assert [r["iteration"] for r in metric_rows(run)][-1] >= stopped_at
 
     resumed = subprocess.run(
         [
@@ -347,4 +341,4 @@ def test_ctrl_c_stops_every_rank_at_the_same_step_and_the_run_resumes(tmp_path, 
         timeout=300,
     )
     assert resumed.returncode == 0, resumed.stderr[-4000:]
-    assert [r["iteration"] for r in _rows(run)] == list(range(stopped_at + 2))
+    assert [r["iteration"] for r in metric_rows(run)] == list(range(stopped_at + 2))

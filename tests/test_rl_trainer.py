@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from rl_fixtures import PointVecEnv, make_point_env, make_tiny_base, train_config
+from rl_fixtures import PointVecEnv, make_point_env, make_tiny_base, metric_rows, train_config
 from safetensors.torch import load_file
 
 from lerobot_korr.rl import trainer as trainer_mod
@@ -18,17 +18,10 @@ from lerobot_korr.rl.checkpoint import CheckpointError, last_checkpoint, load_tr
 from lerobot_korr.rl.rollout import NonFiniteError
 from lerobot_korr.rl.trainer import FeatureMismatchError, train
 
-TIMING_KEYS = {"time_s", "rollout_s", "update_s", "rollout_sps", "sps", "eval/time_s"}
-
 
 @pytest.fixture(scope="module")
 def base_dir(tmp_path_factory) -> Path:
     return make_tiny_base(tmp_path_factory.mktemp("base") / "diffusion")
-
-
-def _rows(run_dir: Path) -> list[dict]:
-    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
-    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in rows]
 
 
 def _weights(ckpt: Path) -> dict[str, torch.Tensor]:
@@ -50,12 +43,14 @@ def test_run_writes_checkpoints_metrics_curve_and_best(tmp_path, base_dir):
     assert set(state) == {"actor_optimizer", "critic_optimizer", "reward_normalizer", "rng"}
     assert state["actor_optimizer"]["state"], "the actor optimizer has moments after 3 updates"
     # Metrics: the start evaluation (iteration 0, the base policy) and one row per iteration.
-    rows = _rows(run)
+    rows = metric_rows(run)
     assert [r["iteration"] for r in rows] == [0, 1, 2, 3]
     assert (
         "eval/success_rate" in rows[0] and "eval/success_rate" in rows[2] and "eval/success_rate" in rows[3]
     )
     assert all(math.isfinite(r["loss/value"]) for r in rows[1:])
+    raw = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["memory/trainer_rss_mb"] > 10 and r["memory/workers_rss_mb"] >= 0 for r in raw[1:])
     csv_lines = (run / "metrics.csv").read_text().splitlines()
     assert csv_lines[0].startswith("iteration,env_steps,") and len(csv_lines) == 5
     assert (run / "training_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -77,7 +72,7 @@ def test_policy_from_checkpoint_loads_and_acts(tmp_path, base_dir):
 def test_same_seed_same_iterations(tmp_path, base_dir):
     train(train_config(tmp_path / "a", base_dir, num_iterations=2), make_env=make_point_env)
     train(train_config(tmp_path / "b", base_dir, num_iterations=2), make_env=make_point_env)
-    assert _rows(tmp_path / "a" / "run") == _rows(tmp_path / "b" / "run")
+    assert metric_rows(tmp_path / "a" / "run") == metric_rows(tmp_path / "b" / "run")
     wa, wb = (
         _weights(tmp_path / "a" / "run" / "checkpoints" / "last"),
         _weights(tmp_path / "b" / "run" / "checkpoints" / "last"),
@@ -85,7 +80,7 @@ def test_same_seed_same_iterations(tmp_path, base_dir):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     other = train_config(tmp_path / "c", base_dir, num_iterations=2, seed=8)
     train(other, make_env=make_point_env)
-    assert _rows(tmp_path / "c" / "run") != _rows(tmp_path / "a" / "run")
+    assert metric_rows(tmp_path / "c" / "run") != metric_rows(tmp_path / "a" / "run")
 
 
 class _CtrlCAt:
@@ -124,7 +119,7 @@ def test_ctrl_c_saves_and_resumed_run_matches_uninterrupted(tmp_path, base_dir):
     resumed = train_config(tmp_path / "killed", base_dir, num_iterations=4, save_freq=10, resume=True)
     result = train(resumed, make_env=make_point_env)
     assert result.iterations == 4 and not result.interrupted
-    assert _rows(run) == _rows(tmp_path / "full" / "run")
+    assert metric_rows(run) == metric_rows(tmp_path / "full" / "run")
     w_full = _weights(tmp_path / "full" / "run" / "checkpoints" / "last")
     w_resumed = _weights(run / "checkpoints" / "last")
     assert w_full.keys() == w_resumed.keys() and all(torch.equal(w_full[k], w_resumed[k]) for k in w_full)
@@ -141,16 +136,27 @@ def test_stop_between_iterations_checkpoints_that_iteration(tmp_path, base_dir):
     assert last_checkpoint(tmp_path / "run").name == "000001"
 
 
-def test_resume_refuses_a_changed_shape_field(tmp_path, base_dir):
+def _files(run: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
+
+
+def test_resume_refuses_another_config_and_loses_nothing(tmp_path, base_dir):
     train(train_config(tmp_path, base_dir, num_iterations=1), make_env=make_point_env)
-    changed = train_config(tmp_path, base_dir, num_iterations=2, resume=True, policy={"obs_lift_dim": 32})
-    with pytest.raises(ValueError, match=r"policy\.obs_lift_dim \(checkpoint: 16, now: 32\)"):
-        train(changed, make_env=make_point_env)
-    changed = train_config(tmp_path, base_dir, num_iterations=2, resume=True, num_envs=8)
-    with pytest.raises(ValueError, match=r"num_envs \(checkpoint: 4, now: 8\)"):
-        train(changed, make_env=make_point_env)
-    # A behavioural field (and a longer run) may change.
-    ok = train_config(tmp_path, base_dir, num_iterations=2, resume=True, ppo={"clip_coef": 0.1})
+    run = tmp_path / "run"
+    before = _files(run)
+    for overrides, named in (
+        ({"policy": {"obs_lift_dim": 32}}, r"policy\.obs_lift_dim \(checkpoint: 16, now: 32\)"),
+        ({"num_envs": 8}, r"num_envs \(checkpoint: 4, now: 8\)"),
+        ({"ppo": {"clip_coef": 0.1}}, r"ppo\.clip_coef \(checkpoint: 0\.2, now: 0\.1\)"),
+        ({"policy": {"action_scale": 0.5}}, r"policy\.action_scale \(checkpoint: 0\.1, now: 0\.5\)"),
+        ({"seed": 8}, r"seed \(checkpoint: 7, now: 8\)"),
+    ):
+        changed = train_config(tmp_path, base_dir, num_iterations=2, resume=True, **overrides)
+        with pytest.raises(ValueError, match="another config.*" + named + ".*Only these may change"):
+            train(changed, make_env=make_point_env)
+        assert _files(run) == before, f"a refused resume ({overrides}) changed the run directory"
+    # Run-control fields (a longer run, checkpoint spacing, threads) may change.
+    ok = train_config(tmp_path, base_dir, num_iterations=2, resume=True, save_freq=5, torch_num_threads=1)
     assert train(ok, make_env=make_point_env).iterations == 2
 
 
@@ -274,7 +280,7 @@ def test_detach_switch_stops_rl_gradients_reaching_the_dynamics(tmp_path, base_d
 def test_other_variants_train(tmp_path, base_dir, dynamics):
     cfg = train_config(tmp_path, base_dir, num_iterations=1, policy={"dynamics": dynamics})
     result = train(cfg, make_env=make_point_env)
-    rows = _rows(tmp_path / "run")
+    rows = metric_rows(tmp_path / "run")
     assert result.iterations == 1
     if dynamics == "none":
         assert rows[-1]["loss/dynamics"] == 0.0
@@ -294,7 +300,7 @@ def test_evaluation_with_disturbances_and_separate_eval_envs(tmp_path, base_dir)
     )
     train(cfg, make_env=make_env)
     assert sorted(built) == [(False, 3), (False, 4), (True, 3)]
-    row = _rows(tmp_path / "run")[-1]
+    row = metric_rows(tmp_path / "run")[-1]
     assert row["eval/episodes"] == 5 and row["eval_disturbed/episodes"] == 5
 
 

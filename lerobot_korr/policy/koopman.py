@@ -5,6 +5,8 @@ All of them work in the base policy's normalized state/action spaces and share o
     imagine(x, a) -> (B, output_dim)    what the residual actor conditions on
     loss(x, a, x_next, mask) -> scalar  the model's prediction loss on transitions
     encode(x) -> (B, encoded_dim)       the space a goal state is compared in (g(x) for Koopman, else x)
+    step_encoded(e, a) -> (B, encoded_dim)  one predicted step inside that space, so predictions can be
+                                        chained over many steps (Koopman: A z + B a; MLP: f(x, a))
 """
 
 from __future__ import annotations
@@ -123,6 +125,9 @@ class KoopmanDynamics(nn.Module):
         """The imagined latent lives in the lifted space, so a goal is compared there too."""
         return self.lift(x)
 
+    def step_encoded(self, z: Tensor, action: Tensor) -> Tensor:
+        return self.operator(z, action)
+
 
 class MLPDynamics(nn.Module):
     """Non-linear baseline (the paper's appendix E): a 2-layer MLP predicts the next state.
@@ -152,6 +157,9 @@ class MLPDynamics(nn.Module):
     def encode(self, x: Tensor) -> Tensor:
         return x
 
+    def step_encoded(self, x: Tensor, action: Tensor) -> Tensor:
+        return self.imagine(x, action)
+
 
 class NoDynamics(nn.Module):
     """ResiP: no dynamics model; the actor sees the state and the base action, [x, a]."""
@@ -170,3 +178,6 @@ class NoDynamics(nn.Module):
 
     def encode(self, x: Tensor) -> Tensor:
         return x
+
+    def step_encoded(self, x: Tensor, action: Tensor) -> Tensor:
+        raise TypeError("ResiP (dynamics=none) has no dynamics model to predict with")

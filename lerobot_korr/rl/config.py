@@ -20,27 +20,32 @@ from lerobot.configs.policies import PreTrainedConfig
 
 TRAIN_CONFIG_NAME = "train_config.json"
 
-# Policy fields that change parameter shapes or the set of parameters: a checkpoint written with one value
-# cannot be resumed with another. (Other fields, e.g. `action_scale`, only change behaviour.)
-SHAPE_DEFINING_POLICY_FIELDS = (
-    "type",
-    "base_policy_path",
-    "base_policy_revision",
-    "dynamics",
-    "obs_lift_dim",
-    "lift_hidden_dims",
-    "koopman_operator",
-    "mlp_dynamics_hidden_dim",
-    "goal_conditioned",
-    "learn_std",
-    "actor_hidden_size",
-    "actor_num_layers",
-    "actor_bias_on_last_layer",
-    "critic_hidden_size",
-    "critic_num_layers",
+# Fields a resumed run may change: where and how the run executes, and how far it goes. Every other field
+# (the env, the policy, PPO's hyper-parameters, seeds, evaluation) defines the experiment, so a run directory
+# continues only with the config that made it. Dotted prefixes match whole sub-configs.
+RESUMABLE_FIELDS = (
+    "resume",
+    "output_dir",
+    "job_name",
+    "num_iterations",
+    "save_freq",
+    "keep_last_n_checkpoints",
+    "torch_num_threads",
+    "num_workers",
+    "distributed_timeout_s",
+    "wandb",
+    "eval.num_envs",
+    "policy.device",
+    "policy.use_amp",
+    "policy.push_to_hub",
+    "policy.repo_id",
+    "policy.private",
+    "policy.tags",
+    "policy.license",
+    # Filled in from the base when the policy is built; a base that no longer fits is refused by name there.
+    "policy.input_features",
+    "policy.output_features",
 )
-# Trainer fields that shape the saved training state (the reward normalizer's per-env return tracker).
-SHAPE_DEFINING_TRAIN_FIELDS = ("num_envs", "ppo.normalize_reward")
 
 
 @dataclass
@@ -284,13 +289,6 @@ def env_episode_length(env_cfg: Any) -> int | None:
     return None if length is None else int(length)
 
 
-def _get(config: Any, dotted: str) -> Any:
-    value = config
-    for part in dotted.split("."):
-        value = getattr(value, part, None) if not isinstance(value, dict) else value.get(part)
-    return value
-
-
 def _canonical_path(value: Any) -> Any:
     # The policy records a local base as an absolute path; a relative CLI path to the same dir is no change.
     if isinstance(value, str) and Path(value).expanduser().is_dir():
@@ -298,22 +296,33 @@ def _canonical_path(value: Any) -> Any:
     return value
 
 
-def shape_field_changes(saved: KORRTrainConfig, current: KORRTrainConfig) -> list[str]:
-    """Names (dotted, e.g. `policy.obs_lift_dim`) of shape-defining fields whose values differ."""
+def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(value, dict):
+        flat: dict[str, Any] = {}
+        for key, item in value.items():
+            flat.update(_flatten(item, f"{prefix}.{key}" if prefix else str(key)))
+        return flat
+    return {prefix: list(value) if isinstance(value, tuple) else value}
+
+
+def _resumable(name: str) -> bool:
+    return any(name == field or name.startswith(field + ".") for field in RESUMABLE_FIELDS)
+
+
+def resume_config_changes(saved: KORRTrainConfig, current: KORRTrainConfig) -> list[str]:
+    """Fields (dotted, e.g. `policy.obs_lift_dim`) that differ between a checkpoint's config and the one a
+    run resumes with, other than the `RESUMABLE_FIELDS`; each as `name (checkpoint: old, now: new)`."""
+    old_flat, new_flat = _flatten(saved.to_dict()), _flatten(current.to_dict())
     changed = []
-    for name in SHAPE_DEFINING_POLICY_FIELDS:
-        old, new = _get(saved.policy, name), _get(current.policy, name)
-        if isinstance(old, list | tuple) and isinstance(new, list | tuple):
-            old, new = list(old), list(new)
-        if name == "base_policy_path":
+    for name in sorted(set(old_flat) | set(new_flat)):
+        if _resumable(name):
+            continue
+        old, new = old_flat.get(name), new_flat.get(name)
+        if name == "policy.base_policy_path":
             old, new = _canonical_path(old), _canonical_path(new)
-        if name == "base_policy_revision" and new is None:
+        if name == "policy.base_policy_revision" and new is None:
             # The saved config pins the commit it resolved; "unspecified" now means the same base.
             continue
-        if old != new:
-            changed.append(f"policy.{name} (checkpoint: {old!r}, now: {new!r})")
-    for name in SHAPE_DEFINING_TRAIN_FIELDS:
-        old, new = _get(saved, name), _get(current, name)
         if old != new:
             changed.append(f"{name} (checkpoint: {old!r}, now: {new!r})")
     return changed

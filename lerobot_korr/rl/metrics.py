@@ -40,6 +40,8 @@ CSV_COLUMNS = (
     "eval/return",
     "eval_disturbed/success_rate",
     "eval_disturbed/return",
+    "memory/trainer_rss_mb",
+    "memory/workers_rss_mb",
 )
 
 

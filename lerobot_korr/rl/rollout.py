@@ -214,11 +214,16 @@ def evaluate(
     seed: int,
     device: torch.device | str,
     max_steps: int,
+    on_episode: Callable[[bool], None] | None = None,
+    on_step: Callable[[np.ndarray, Tensor, Tensor], None] | None = None,
 ) -> EpisodeStats:
     """Success rate of the deterministic residual (its mean) over episodes on seeds seed..seed+n-1.
 
     Envs are run in rounds of `num_envs`; each counts its first episode only. An episode still running
-    after `max_steps` counts as a failure.
+    after `max_steps` counts as a failure. The returned episodes are in seed order, so episode i is seed
+    `seed + i`; `on_episode(success)` is called as each one ends (for a progress bar), and
+    `on_step(episodes, x, a_exe)` at every step with the normalized state and executed action of all envs
+    and each env's episode index (-1 once its counted episode has ended), to record trajectories.
     """
     stats = EpisodeStats()
     for round_index in range(math.ceil(n_episodes / num_envs)):
@@ -229,26 +234,32 @@ def evaluate(
         active[:wanted] = True
         ep_return = np.zeros(num_envs)
         ep_success = np.zeros(num_envs, dtype=bool)
+        ep_length = np.full(num_envs, max_steps)
         for step in range(max_steps):
             batch = observation_to_batch(obs, device)
             check_finite_observation(batch, f"evaluation step {step}")
-            *_, env_action = policy_step(policy, batch, deterministic=True)
+            x, _, _, a_exe, env_action = policy_step(policy, batch, deterministic=True)
+            if on_step is not None:
+                episodes = np.where(active, round_index * num_envs + np.arange(num_envs), -1)
+                on_step(episodes, x, a_exe)
             obs, reward, terminated, truncated, info = vec_env.step(env_action)
             done = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
             ep_return[active] += np.asarray(reward, dtype=np.float64)[active]
             success = np.asarray(info.get("is_success", np.zeros(num_envs, dtype=bool)), dtype=bool)
             ep_success[active] |= success[active]
             for env in np.nonzero(done & active)[0]:
-                stats.returns.append(float(ep_return[env]))
-                stats.lengths.append(step + 1)
-                stats.successes.append(bool(ep_success[env]))
+                ep_length[env] = step + 1
+                if on_episode is not None:
+                    on_episode(bool(ep_success[env]))
             active &= ~done
             if done.any():
                 policy.reset(env_ids=np.nonzero(done)[0].tolist())
             if not active.any():
                 break
-        for env in np.nonzero(active)[0]:
-            stats.returns.append(float(ep_return[env]))
-            stats.lengths.append(max_steps)
-            stats.successes.append(bool(ep_success[env]))
+        if on_episode is not None:
+            for env in np.nonzero(active)[0]:
+                on_episode(bool(ep_success[env]))
+        stats.returns.extend(float(r) for r in ep_return[:wanted])
+        stats.lengths.extend(int(n) for n in ep_length[:wanted])
+        stats.successes.extend(bool(s) for s in ep_success[:wanted])
     return stats

@@ -37,13 +37,15 @@ from lerobot_korr.rl.checkpoint import (
     update_last_link,
 )
 from lerobot_korr.rl.config import (
+    RESUMABLE_FIELDS,
     TRAIN_CONFIG_NAME,
     KORRTrainConfig,
     env_episode_length,
     replace_env,
-    shape_field_changes,
+    resume_config_changes,
 )
 from lerobot_korr.rl.distributed import SINGLE_PROCESS, Distributed
+from lerobot_korr.rl.memory import resident_memory_mb
 from lerobot_korr.rl.metrics import CURVE_PNG, MetricsWriter, WandBRun, plot_training_curve
 from lerobot_korr.rl.normalize import RewardNormalizer
 from lerobot_korr.rl.ppo import (
@@ -477,10 +479,14 @@ class Trainer:
             )
         saved_cfg_path = ckpt / PRETRAINED_DIR / TRAIN_CONFIG_NAME
         saved = KORRTrainConfig.load(saved_cfg_path)
-        changes = shape_field_changes(saved, self.cfg)
+        changes = resume_config_changes(saved, self.cfg)
         if changes:
             raise ValueError(
-                f"Cannot resume from {ckpt}: shape-defining config fields changed: " + "; ".join(changes)
+                f"Cannot resume from {ckpt}: it was made with another config. Changed: "
+                + "; ".join(changes)
+                + ". Only these may change when resuming: "
+                + ", ".join(RESUMABLE_FIELDS)
+                + ". To change the experiment, start a new run in another --output_dir."
             )
         return ckpt
 
@@ -837,6 +843,7 @@ class Trainer:
             "lr/critic": lr_critic,
             **_stats_row("train", stats),
             **update,
+            **resident_memory_mb(),
         }
         is_last = self.iteration == cfg.num_iterations
         if cfg.eval.freq and (self.iteration % cfg.eval.freq == 0 or is_last):

@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Any
 
 import draccus
-import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -71,50 +70,39 @@ def load_policy(path: str, device: str = "cpu") -> Any:
 
 
 def run_episodes(policy: Any, env_cfg: FurnitureEnvConfig, cfg: EvalConfig) -> dict[str, Any]:
-    """Every episode's outcome on seeds seed..seed+n-1, each env counting its first episode only."""
+    """Every episode's outcome on seeds seed..seed+n-1: the trainer's evaluation loop, with a progress bar."""
     from lerobot_korr.envs import make_vector_env
-    from lerobot_korr.rl.rollout import check_finite_observation, observation_to_batch, policy_step
+    from lerobot_korr.rl.rollout import evaluate
     from lerobot_korr.rl.trainer import check_env_spaces
 
     num_envs = min(cfg.num_envs, cfg.n_episodes)
     vec_env = make_vector_env(env_cfg, num_envs=num_envs, num_workers=min(cfg.num_workers, num_envs))
     max_steps = int(vec_env.get_attr("episode_length")[0])
-    successes = np.zeros(cfg.n_episodes, dtype=bool)
-    lengths = np.zeros(cfg.n_episodes, dtype=int)
     bar = tqdm(total=cfg.n_episodes, desc=f"eval {env_cfg.task}/{env_cfg.randomness}", unit="ep")
+    successes = 0
+
+    def on_episode(success: bool) -> None:
+        nonlocal successes
+        successes += success
+        bar.update(1)
+        bar.set_postfix(success=f"{successes / bar.n:.1%}")
+
     try:
-        for start in range(0, cfg.n_episodes, num_envs):
-            wanted = min(num_envs, cfg.n_episodes - start)
-            obs, _ = vec_env.reset(seed=cfg.seed + start)
-            if start == 0:
-                check_env_spaces(vec_env, obs, policy)
-            policy.reset()
-            active = np.arange(num_envs) < wanted
-            for step in range(max_steps):
-                batch = observation_to_batch(obs, cfg.policy.device)
-                check_finite_observation(batch, f"evaluation step {step}")
-                with torch.no_grad():
-                    *_, env_action = policy_step(policy, batch, deterministic=True)
-                obs, _, terminated, truncated, info = vec_env.step(env_action)
-                success = np.asarray(info["is_success"], dtype=bool)
-                done = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
-                for env in np.nonzero(active & (done | success))[0]:
-                    successes[start + env] = success[env]
-                    lengths[start + env] = step + 1
-                    bar.update(1)
-                active &= ~(done | success)
-                if done.any():
-                    policy.reset(env_ids=np.nonzero(done)[0].tolist())
-                if not active.any():
-                    break
-            for env in np.nonzero(active)[0]:
-                lengths[start + env] = max_steps
-                bar.update(1)
-            bar.set_postfix(success=f"{successes[: start + wanted].mean():.1%}")
+        # Refuse a policy whose base was trained on other features before any episode runs.
+        obs, _ = vec_env.reset(seed=cfg.seed)
+        check_env_spaces(vec_env, obs, policy)
+        stats = evaluate(
+            policy, vec_env, num_envs, cfg.n_episodes, cfg.seed, cfg.policy.device, max_steps, on_episode
+        )
     finally:
         bar.close()
         vec_env.close()
-    return {"successes": successes.tolist(), "lengths": lengths.tolist(), "max_steps": max_steps}
+    return {
+        "successes": stats.successes,
+        "lengths": stats.lengths,
+        "returns": stats.returns,
+        "max_steps": max_steps,
+    }
 
 
 def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
@@ -125,6 +113,8 @@ def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
     if cfg.torch_num_threads > 0:
         torch.set_num_threads(cfg.torch_num_threads)
     policy = load_policy(cfg.policy.path, cfg.policy.device)
+    # The diffusion base draws noise from torch's generator: seed it so a record can be re-run exactly.
+    torch.manual_seed(cfg.seed)
     t0 = time.perf_counter()
     episodes = run_episodes(policy, cfg.env, cfg)
     wall = time.perf_counter() - t0
@@ -147,6 +137,7 @@ def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
         "machine": machine_description(),
         "episode_success": episodes["successes"],
         "episode_length": episodes["lengths"],
+        "episode_return": episodes["returns"],
     }
 
 
