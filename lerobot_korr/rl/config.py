@@ -34,6 +34,9 @@ RESUMABLE_FIELDS = (
     "num_workers",
     "distributed_timeout_s",
     "wandb",
+    # How often to evaluate goes with how far the run goes (the quickstart spaces its evaluations over the
+    # budget); the evaluation itself (seeds, episodes, disturbance) is part of the experiment.
+    "eval.freq",
     "eval.num_envs",
     "policy.device",
     "policy.use_amp",

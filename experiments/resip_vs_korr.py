@@ -1,0 +1,399 @@
+"""ResiP vs KORR vs ResiP + MLP dynamics on the committed one_leg base: the paper's Tables 1 and 2 and
+Fig. 4b at the budget these machines can pay. Every stage resumes where it stopped, so the experiment
+spans sessions:
+
+    python experiments/resip_vs_korr.py train      # each variant, one after the other, --resume'd
+    python experiments/resip_vs_korr.py evaluate   # base + each best policy, 4 settings, held-out seeds
+    python experiments/resip_vs_korr.py report     # tables, JSON, plots, portable policies under results/
+    python experiments/resip_vs_korr.py all        # the three in order
+
+`train` runs `lerobot-korr-train` with one config file for every variant (configs/train/
+korr_one_leg_low.yaml; only `policy.dynamics` / `policy.koopman_operator` differ), so the budget, seeds
+and PPO settings are the same. A finished run is skipped; an interrupted one continues from its last
+checkpoint. `evaluate` writes one `lerobot-korr-eval` record per policy and setting and skips records
+that exist. `status` prints where each run and record stands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+CONFIG = REPO / "configs" / "train" / "korr_one_leg_low.yaml"
+
+
+@dataclass
+class Experiment:
+    """Where the experiment reads and writes, and its budget. The defaults are the committed experiment;
+    the test runs the same code on a tiny base with small settings."""
+
+    base: Path = REPO / "policies" / "dp_one_leg_low"
+    runs: Path = REPO / "runs" / "resip_vs_korr"
+    results: Path = REPO / "results" / "resip_vs_korr"
+    policies: Path = REPO / "policies" / "refined"
+    env_steps: int = 1_008_000  # per variant: 90 iterations of 16 envs x 700 steps
+    num_envs: int = 16
+    steps_per_iteration: int = 700  # one whole one_leg episode per env per iteration
+    n_episodes: int = 200  # per policy and evaluation setting
+    prediction_episodes: int = 10
+    horizon: int = 20
+    # Extra flags: `env_flags` for every train, eval and prediction command (e.g. the test's shorter
+    # episodes), `train_flags` for training only.
+    env_flags: list[str] = field(default_factory=list)
+    train_flags: list[str] = field(default_factory=list)
+
+
+def shown(path: Path) -> str:
+    """A path relative to the repository when inside it (so recorded commands run from any clone)."""
+    path = Path(path).resolve()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
+# name -> overrides of the shared config. The order is the order of training (the budget's priority).
+VARIANTS: dict[str, list[str]] = {
+    "resip": ["--policy.dynamics=none"],
+    "korr": ["--policy.dynamics=koopman", "--policy.koopman_operator=free"],
+    "resip_mlp": ["--policy.dynamics=mlp"],
+    "korr_stable": ["--policy.dynamics=koopman", "--policy.koopman_operator=stable"],
+}
+LABELS = {
+    "base": "DP (base)",
+    "resip": "ResiP",
+    "korr": "KORR (free A)",
+    "resip_mlp": "ResiP + MLP dynamics",
+    "korr_stable": "KORR (stable A)",
+}
+# (randomness, disturbance): Table 1 is low w/o and w/; Table 2 is the low-trained policies at med.
+SETTINGS = [("low", False), ("low", True), ("med", False), ("med", True)]
+# The paper's one_leg numbers (%, 1024 rollouts each): Table 1, and Table 2's low -> med.
+PAPER = {
+    "base": {"low": 47.97, "med": 23.93},
+    "resip": {("low", False): 98.14, ("low", True): 85.35, ("med", False): 16.41},
+    "korr": {("low", False): 98.73, ("low", True): 90.38, ("med", False): 22.27},
+}
+
+# Training-time evaluation picks each variant's best checkpoint: 32 clean episodes on the trainer's eval
+# seeds (1,000,000+) every 10 iterations. Disturbed evaluation is left to `evaluate` (it would double the
+# cost of training-time evaluation).
+TRAIN_FLAGS = [
+    "--num_workers=2",
+    "--eval.freq=10",
+    "--eval.n_episodes=32",
+    "--eval.with_disturbance=false",
+    "--save_freq=2",
+    "--keep_last_n_checkpoints=2",
+    "--torch_num_threads=1",
+    "--seed=1000",
+]
+EVAL_SEED = 500_000  # held out: demos use 1000+, training evaluations 1,000,000+, the base table 100,000+
+
+
+def run_dir(exp: Experiment, variant: str) -> Path:
+    return exp.runs / variant
+
+
+def iterations_for(exp: Experiment) -> int:
+    return math.ceil(exp.env_steps / (exp.num_envs * exp.steps_per_iteration))
+
+
+def train_command(exp: Experiment, variant: str, resume: bool) -> list[str]:
+    return [
+        str(BIN / "lerobot-korr-train"),
+        f"--config_path={shown(CONFIG)}",
+        f"--policy.base_policy_path={shown(exp.base)}",
+        *VARIANTS[variant],
+        *TRAIN_FLAGS,
+        f"--num_envs={exp.num_envs}",
+        f"--steps_per_iteration={exp.steps_per_iteration}",
+        f"--num_iterations={iterations_for(exp)}",
+        f"--output_dir={shown(run_dir(exp, variant))}",
+        f"--job_name=resip_vs_korr_{variant}",
+        *exp.env_flags,
+        *exp.train_flags,
+        f"--resume={'true' if resume else 'false'}",
+    ]
+
+
+def _metrics(exp: Experiment, variant: str) -> list[dict[str, Any]]:
+    path = run_dir(exp, variant) / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def trained_iterations(exp: Experiment, variant: str) -> int:
+    last = run_dir(exp, variant) / "checkpoints" / "last"
+    return int(last.resolve().name) if last.exists() else 0
+
+
+def _run(command: list[str]) -> None:
+    print("+", " ".join(command), flush=True)
+    done = subprocess.run(command, cwd=REPO)
+    if done.returncode != 0:
+        sys.exit(done.returncode)
+
+
+def train(exp: Experiment, variants: list[str]) -> None:
+    for variant in variants:
+        if trained_iterations(exp, variant) >= iterations_for(exp):
+            print(f"{variant}: done ({trained_iterations(exp, variant)} iterations)")
+            continue
+        resume = (run_dir(exp, variant) / "checkpoints" / "last").exists()
+        _run(train_command(exp, variant, resume))
+
+
+def best_policy(exp: Experiment, variant: str) -> Path:
+    return run_dir(exp, variant) / "best" / "pretrained_model"
+
+
+def record_path(exp: Experiment, name: str, randomness: str, disturbed: bool) -> Path:
+    return exp.results / "eval" / f"{name}_{randomness}_{'w' if disturbed else 'wo'}.json"
+
+
+def policies_to_evaluate(exp: Experiment, variants: list[str]) -> dict[str, Path]:
+    found = {"base": exp.base}
+    for variant in variants:
+        if best_policy(exp, variant).exists():
+            found[variant] = best_policy(exp, variant)
+        else:
+            print(f"{variant}: no best policy yet in {best_policy(exp, variant).parent}; not evaluated")
+    return found
+
+
+def evaluate(exp: Experiment, variants: list[str]) -> None:
+    for name, policy in policies_to_evaluate(exp, variants).items():
+        for randomness, disturbed in SETTINGS:
+            out = record_path(exp, name, randomness, disturbed)
+            if out.exists() and json.loads(out.read_text())["episodes"] == exp.n_episodes:
+                continue
+            _run(
+                [
+                    str(BIN / "lerobot-korr-eval"),
+                    f"--policy.path={shown(policy)}",
+                    "--env.task=one_leg",
+                    f"--env.randomness={randomness}",
+                    f"--env.disturbance={'true' if disturbed else 'false'}",
+                    f"--seed={EVAL_SEED}",
+                    f"--n_episodes={exp.n_episodes}",
+                    "--torch_num_threads=1",
+                    *exp.env_flags,
+                    f"--output={shown(out)}",
+                ]
+            )
+
+
+def _cell(record: dict[str, Any] | None) -> str:
+    if record is None:
+        return "—"
+    lo, hi = record["ci95"]
+    return f"{100 * record['success']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] (n={record['episodes']})"
+
+
+def _paper(name: str, randomness: str, disturbed: bool) -> str:
+    if name == "base":
+        value = PAPER["base"].get(randomness)
+    else:
+        value = PAPER.get(name, {}).get((randomness, disturbed))
+    return "—" if value is None else f"{value:.2f}"
+
+
+def training_summary(exp: Experiment, variant: str) -> dict[str, Any]:
+    rows = _metrics(exp, variant)
+    train_rows = [r for r in rows if r["iteration"] > 0]
+    evals = [(r["env_steps"], r["eval/success_rate"]) for r in rows if r.get("eval/success_rate") is not None]
+    kl = [r["ppo/approx_kl"] for r in train_rows if r.get("ppo/approx_kl") is not None]
+    memory = [
+        (r["memory/trainer_rss_mb"], r["memory/workers_rss_mb"])
+        for r in train_rows
+        if r.get("memory/trainer_rss_mb") is not None
+    ]
+    best_info = run_dir(exp, variant) / "best" / "eval_info.json"
+    return {
+        "iterations": trained_iterations(exp, variant),
+        "env_steps": train_rows[-1]["env_steps"] if train_rows else 0,
+        # Summed per iteration: a resumed run's clock restarts, these do not.
+        "wall_s": round(
+            sum(r["rollout_s"] + r["update_s"] + (r.get("eval/time_s") or 0) for r in train_rows), 1
+        ),
+        "eval_curve": evals,
+        "best": json.loads(best_info.read_text()) if best_info.exists() else None,
+        "max_approx_kl": max(kl) if kl else None,
+        "rss_mb_first_last": [memory[0], memory[-1]] if memory else None,
+        "command": " ".join(["lerobot-korr-train", *train_command(exp, variant, resume=True)[1:]]),
+    }
+
+
+def plot_success(exp: Experiment, variants: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for variant in variants:
+        curve = training_summary(exp, variant)["eval_curve"]
+        if curve:
+            ax.plot([s for s, _ in curve], [100 * v for _, v in curve], "o-", ms=3, label=LABELS[variant])
+    ax.set_xlabel("training env steps")
+    ax.set_ylabel("success (%), training-time evaluation")
+    ax.set_title("one_leg low, w/o disturbance: refinement of the committed DP base", fontsize=9)
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    if ax.lines:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def export_policy(exp: Experiment, variant: str) -> Path | None:
+    """The best residual as a portable korr save under policies/refined/<variant> (its base is recorded
+    relative to that folder, so a clone anywhere loads it)."""
+    from lerobot_korr.policy.modeling_korr import KORRPolicy
+
+    if not best_policy(exp, variant).exists():
+        return None
+    target = exp.policies / variant
+    tmp = target.with_name(f".tmp-{variant}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    KORRPolicy.from_pretrained(best_policy(exp, variant)).save_pretrained(tmp)
+    shutil.rmtree(target, ignore_errors=True)
+    tmp.rename(target)
+    return target
+
+
+def _table(exp: Experiment, names: list[str], records: dict, summaries: dict) -> str:
+    lines = [
+        "# ResiP vs KORR on one_leg (trained at low, w/o disturbance)",
+        "",
+        f"Success % [95 % Wilson CI] (episodes), seeds {EVAL_SEED}+ (held out from training and selection).",
+        "The paper's number (1024 rollouts, hundreds of millions of env steps) beside ours.",
+        "",
+        "| policy | env steps | low w/o | paper | low w/ | paper | med w/o (Table 2) | paper | med w/ |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in names:
+        steps = "0" if name == "base" else f"{summaries[name]['env_steps']:,}"
+        cells = []
+        for r, d in SETTINGS:
+            cells.append(_cell(records.get((name, r, d))))
+            if (r, d) != ("med", True):
+                cells.append(_paper(name, r, d))
+        lines.append(f"| {LABELS[name]} | {steps} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def prediction_error(exp: Experiment, variants: list[str]) -> dict[str, Any] | None:
+    with_dynamics = [v for v in variants if v != "resip" and best_policy(exp, v).exists()]
+    if not with_dynamics:
+        return None
+    out = exp.results / "prediction_error.json"
+    _run(
+        [
+            str(BIN / "lerobot-korr-prediction-error"),
+            "--policies=[" + ",".join(shown(best_policy(exp, v)) for v in with_dynamics) + "]",
+            "--env.task=one_leg",
+            "--env.randomness=low",
+            "--seed=300000",
+            f"--n_episodes={exp.prediction_episodes}",
+            f"--horizon={exp.horizon}",
+            "--torch_num_threads=1",
+            *exp.env_flags,
+            f"--output={shown(out)}",
+            f"--plot={shown(exp.results / 'prediction_error.png')}",
+        ]
+    )
+    return json.loads(out.read_text())
+
+
+def report(exp: Experiment, variants: list[str]) -> None:
+    from lerobot_korr.rl.evaluation import git_revision, machine_description
+
+    exp.results.mkdir(parents=True, exist_ok=True)
+    names = ["base", *variants]
+    records = {
+        (name, r, d): json.loads(p.read_text())
+        for name in names
+        for r, d in SETTINGS
+        if (p := record_path(exp, name, r, d)).exists()
+    }
+    summaries = {v: training_summary(exp, v) for v in variants}
+    (exp.results / "tables.md").write_text(_table(exp, names, records, summaries))
+    plot_success(exp, variants, exp.results / "success_vs_env_steps.png")
+    summary = {
+        "evaluations": [
+            {"policy": name, **{k: v for k, v in rec.items() if not k.startswith("episode_")}}
+            for (name, _, _), rec in records.items()
+        ],
+        "training": summaries,
+        "prediction_error": prediction_error(exp, variants),
+        "exported_policies": {v: shown(p) for v in variants if (p := export_policy(exp, v)) is not None},
+        "paper": {k: {str(kk): vv for kk, vv in v.items()} for k, v in PAPER.items()},
+        "git_revision": git_revision(REPO),
+        "machine": machine_description(),
+    }
+    tmp = exp.results / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=1))
+    tmp.replace(exp.results / "summary.json")
+    print((exp.results / "tables.md").read_text())
+
+
+def status(exp: Experiment, variants: list[str]) -> None:
+    for variant in variants:
+        done = trained_iterations(exp, variant)
+        print(f"{variant}: {done}/{iterations_for(exp)} iterations in {shown(run_dir(exp, variant))}")
+    for name in ["base", *variants]:
+        for r, d in SETTINGS:
+            p = record_path(exp, name, r, d)
+            state = f"{json.loads(p.read_text())['episodes']} episodes" if p.exists() else "missing"
+            print(f"  eval {name} {r} {'w/' if d else 'w/o'}: {state}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("stage", choices=["train", "evaluate", "report", "all", "status"])
+    parser.add_argument("--variants", default=",".join(VARIANTS))
+    defaults = Experiment()
+    for name in ("base", "runs", "results", "policies"):
+        parser.add_argument(f"--{name}", type=Path, default=getattr(defaults, name))
+    for name in (
+        "env_steps",
+        "num_envs",
+        "steps_per_iteration",
+        "n_episodes",
+        "prediction_episodes",
+        "horizon",
+    ):
+        parser.add_argument(f"--{name}", type=int, default=getattr(defaults, name))
+    parser.add_argument("--env_flags", type=shlex.split, default=[], help="for every command, one string")
+    parser.add_argument("--train_flags", type=shlex.split, default=[], help="for training, one string")
+    args = parser.parse_args(argv)
+    variants = args.variants.split(",")
+    unknown = sorted(set(variants) - set(VARIANTS))
+    if unknown:
+        parser.error(f"unknown variants {unknown}; valid: {', '.join(VARIANTS)}")
+    exp = Experiment(**{k: v for k, v in vars(args).items() if k not in ("stage", "variants")})
+    if args.stage == "status":
+        status(exp, variants)
+    if args.stage in ("train", "all"):
+        train(exp, variants)
+    if args.stage in ("evaluate", "all"):
+        evaluate(exp, variants)
+    if args.stage in ("report", "all"):
+        report(exp, variants)
+
+
+if __name__ == "__main__":
+    main()
