@@ -52,3 +52,15 @@ def machine_description() -> dict[str, Any]:
     except OSError:
         pass
     return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform()}
+
+
+def write_json_record(path: Path | str, record: dict[str, Any]) -> Path:
+    """Write a JSON record atomically (a temporary file, then a rename), creating its folder."""
+    import json
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    os.replace(tmp, path)
+    return path

@@ -12,7 +12,6 @@ revision and the machine, so anyone can re-run a number and compare.
 
 from __future__ import annotations
 
-import json
 import logging
 import shlex
 import sys
@@ -158,11 +157,9 @@ def main() -> int:
         f"(95% CI {lo:.1%}-{hi:.1%}), seeds {record['seeds'][0]}-{record['seeds'][1]}"
     )
     if cfg.output is not None:
-        cfg.output.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cfg.output.with_name(cfg.output.name + ".tmp")
-        tmp.write_text(json.dumps(record, indent=1))
-        tmp.replace(cfg.output)
-        print(f"record: {cfg.output}")
+        from lerobot_korr.rl.evaluation import write_json_record
+
+        print(f"record: {write_json_record(cfg.output, record)}")
     return 0
 
 

@@ -13,7 +13,6 @@ mean +- std over rollouts, as the paper's Fig. 4b does with MSE.
 
 from __future__ import annotations
 
-import json
 import logging
 import shlex
 import sys
@@ -184,11 +183,9 @@ def main() -> int:
         rel = model["relative_mse_mean"]
         print(f"{model['label']}: relative MSE k=1 {rel[0]:.3g}, k={record['horizon']} {rel[-1]:.3g}")
     if cfg.output is not None:
-        cfg.output.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cfg.output.with_name(cfg.output.name + ".tmp")
-        tmp.write_text(json.dumps(record, indent=1))
-        tmp.replace(cfg.output)
-        print(f"record: {cfg.output}")
+        from lerobot_korr.rl.evaluation import write_json_record
+
+        print(f"record: {write_json_record(cfg.output, record)}")
     if cfg.plot is not None:
         print(f"plot: {plot_prediction_error(record, cfg.plot)}")
     return 0

@@ -173,12 +173,6 @@ def evaluate_on_seeds(policy: Any, train_cfg: Any, cfg: QuickstartConfig, label:
     }
 
 
-def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-
-
 def shown(path: Path) -> str:
     """A path as the user would type it here: relative to the current directory when inside it."""
     path = Path(path).resolve()
@@ -248,7 +242,9 @@ def quickstart(cfg: QuickstartConfig) -> dict[str, Any]:
         best_info = json.loads((run_dir / BEST_DIR / "eval_info.json").read_text())
         summary["refined"]["training_iteration"] = best_info.get("iteration")
     Path(cfg.output_dir).mkdir(parents=True, exist_ok=True)
-    write_json_atomic(Path(cfg.output_dir) / RESULTS_FILE, summary)
+    from lerobot_korr.rl.evaluation import write_json_record
+
+    write_json_record(Path(cfg.output_dir) / RESULTS_FILE, summary)
     return summary
 
 
