@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from lerobot_korr.envs import pieces
 from lerobot_korr.envs.experts import make_expert
 from lerobot_korr.envs.furniture_env import WORKSPACE_HIGH, WORKSPACE_LOW, FurnitureEnv
 from lerobot_korr.envs.rotations import GRIPPER_DOWN, matrix_from_rot6d, rot6d_from_matrix, yaw_matrix
+from lerobot_korr.envs.thread import THREAD_TRAVEL
 
 
 def _hold_action(obs: dict) -> np.ndarray:
@@ -88,7 +88,7 @@ def test_expert_completes_one_leg(seed):
     # Screwing took real turning (a full turn, so several regrasps) and brought the leg down the thread.
     threads = env.furniture_task.threads
     assert env.world.data.qpos[threads.spin_qpos[socket]] < -0.95 * 2 * np.pi
-    assert env.world.data.qpos[threads.slide_qpos[socket]] < -0.8 * pieces.THREAD_TRAVEL
+    assert env.world.data.qpos[threads.slide_qpos[socket]] < -0.8 * THREAD_TRAVEL
 
 
 def test_reach_expert_and_truncation_at_the_cap():

@@ -6,6 +6,7 @@ import pytest
 
 from lerobot_korr.envs import pieces
 from lerobot_korr.envs.furniture_env import FurnitureEnv
+from lerobot_korr.envs.thread import THREAD_PITCH
 
 
 def _seat_leg(env: FurnitureEnv, leg: int, socket: int, offset=(0.0, 0.0), lift: float = 0.0) -> None:
@@ -74,7 +75,7 @@ def test_pressing_down_does_not_screw_but_turning_does(env):
     turned = -data.qpos[threads.spin_qpos[1]]
     descent = -(data.qpos[threads.slide_qpos[1]] - z0)
     assert turned > 1.0
-    assert descent == pytest.approx(turned / (2 * np.pi) * pieces.THREAD_PITCH, rel=0.15)
+    assert descent == pytest.approx(turned / (2 * np.pi) * THREAD_PITCH, rel=0.15)
 
 
 def test_full_turn_with_pose_in_tolerance_is_success(env):

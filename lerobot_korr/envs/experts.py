@@ -7,7 +7,7 @@ randomness levels.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
@@ -86,6 +86,54 @@ class Expert:
     def hold(self, steps: int, grip: float | None = None) -> Iterator[np.ndarray]:
         for _ in range(steps):
             yield self.action(self._target, self._yaw, self._grip if grip is None else grip)
+
+    def seat(
+        self, end: Callable[[], np.ndarray], seat: Callable[[], np.ndarray], engaged: Callable[[], bool]
+    ) -> Iterator[np.ndarray]:
+        """With a part in hand, bring its mating end (`end()`, world) over a thread's seat (`seat()`), then
+        descend until the thread engages, correcting with the measured part pose all the way."""
+        for height, tol, budget in ((0.05, 0.004, 60), (0.012, 0.002, 40)):
+            for _ in range(budget):
+                tcp, _ = self.world.tcp_pose()
+                offset = tcp - end()
+                goal = seat() + offset
+                goal[2] += height
+                yield from self.move(goal, budget=1)
+                if np.linalg.norm(end()[:2] - seat()[:2]) < tol and np.linalg.norm(tcp - goal) < 0.004:
+                    break
+        for _ in range(30):
+            if engaged():
+                return
+            tcp, _ = self.world.tcp_pose()
+            offset = tcp - end()
+            goal = seat() + offset
+            goal[2] -= 0.003
+            yield from self.move(goal, budget=1)
+
+    def twist_in(
+        self,
+        grasp: Callable[[], np.ndarray],
+        fraction: Callable[[], float],
+        open_width: float = 0.05,
+        cycles: int = 8,
+        done: float = 0.995,
+    ) -> Iterator[np.ndarray]:
+        """Screw an engaged thread down in twist-release-regrasp cycles: turn the held part clockwise (seen
+        from above) by TWIST while following its grasp point (`grasp()`, world) down the thread, open to
+        `open_width`, turn back to TWIST_START and grip again, until `fraction()` reaches `done`."""
+        for _cycle in range(cycles):
+            if fraction() >= done:
+                return
+            yaw = self._yaw
+            while yaw > TWIST_START - TWIST + 1e-6:
+                yaw = max(yaw - 0.15, TWIST_START - TWIST)
+                yield self.action(grasp(), yaw, CLOSED)
+            yield from self.hold(2)
+            if fraction() >= done:
+                return
+            yield from self.hold(3, grip=grip_for_width(open_width))
+            yield from self.move(grasp(), yaw=TWIST_START, budget=15)
+            yield from self.hold(5, grip=CLOSED)
 
 
 class OneLegExpert(Expert):
@@ -199,45 +247,18 @@ class OneLegExpert(Expert):
         yield from self.move(lifted, tol=0.01)
 
     def insert(self, leg: int, socket: int) -> Iterator[np.ndarray]:
-        """Bring the leg's bottom over the socket, then descend, correcting with the measured leg pose."""
-        for height, tol, budget in ((0.05, 0.004, 60), (0.012, 0.002, 40)):
-            for _ in range(budget):
-                tcp, _ = self.world.tcp_pose()
-                offset = tcp - self.leg_bottom(leg)
-                goal = self.socket_world(socket) + offset
-                goal[2] += height
-                yield from self.move(goal, budget=1)
-                if np.linalg.norm(self.leg_bottom(leg)[:2] - self.socket_world(socket)[:2]) < tol and (
-                    np.linalg.norm(tcp - goal) < 0.004
-                ):
-                    break
-        for _ in range(30):
-            if self.task.threads.engaged[leg] == socket:
-                return
-            tcp, _ = self.world.tcp_pose()
-            offset = tcp - self.leg_bottom(leg)
-            goal = self.socket_world(socket) + offset
-            goal[2] -= 0.003
-            yield from self.move(goal, budget=1)
+        yield from self.seat(
+            lambda: self.leg_bottom(leg),
+            lambda: self.socket_world(socket),
+            lambda: self.task.threads.engaged[leg] == socket,
+        )
 
     def screw(self, leg: int, socket: int) -> Iterator[np.ndarray]:
-        threads = self.task.threads
-        for _cycle in range(8):
-            if threads.screw_fraction(self.world.data, socket) >= 0.995:
-                return
-            # Twist clockwise (seen from above) while following the leg down the thread.
-            yaw = self._yaw
-            while yaw > TWIST_START - TWIST + 1e-6:
-                yaw = max(yaw - 0.15, TWIST_START - TWIST)
-                top = self.leg_top(leg)
-                yield self.action([top[0], top[1], top[2] - GRASP_BELOW_TOP], yaw, CLOSED)
-            yield from self.hold(2)
-            if threads.screw_fraction(self.world.data, socket) >= 0.995:
-                return
-            yield from self.hold(3, grip=grip_for_width(0.05))
+        def grasp() -> np.ndarray:
             top = self.leg_top(leg)
-            yield from self.move([top[0], top[1], top[2] - GRASP_BELOW_TOP], yaw=TWIST_START, budget=15)
-            yield from self.hold(5, grip=CLOSED)
+            return np.array([top[0], top[1], top[2] - GRASP_BELOW_TOP])
+
+        yield from self.twist_in(grasp, lambda: self.task.threads.screw_fraction(self.world.data, socket))
 
 
 class ReachExpert(Expert):

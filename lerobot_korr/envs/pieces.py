@@ -3,17 +3,16 @@ legs) and the corner fixture the tabletop is pushed against.
 
 Tabletop frame: origin at the plate's centre, z up. The plate spans z in [-PLATE_HALF, PLATE_HALF];
 socket collars rise above it. A socket is a round hole (an octagon of boxes) through the plate and
-collar, closed below by a floor at FLOOR_TOP. Each socket carries a hidden "nut" body with a slide
-and a spin joint on the socket axis, coupled so that descending takes real turning (see
-`thread.py`), and an inactive weld to each leg that the thread engages.
+collar, closed below by a floor at FLOOR_TOP. Each socket is a thread site (`thread.py`) whose seat
+is the floor's top: a hidden nut with coupled slide and spin joints, and an inactive weld to each leg.
+The fixture is shared by every task (`fixture_xml`); the octagon ring makes any round hole.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from lerobot_korr.envs.thread import MatingPart, ThreadSite, thread_equalities_xml
 from lerobot_korr.envs.world import PieceXML
 
 TABLETOP_HALF = 0.08  # a 16 cm square
@@ -27,12 +26,6 @@ LEG_RADIUS = 0.0125
 LEG_HALF_LENGTH = 0.05
 LEG_MASS = 0.1
 TABLETOP_MASS = 0.4
-THREAD_PITCH = 0.005  # m of descent per full turn
-THREAD_TRAVEL = 0.005  # one full turn to screw a leg down
-THREAD_SPIN = 2 * np.pi * THREAD_TRAVEL / THREAD_PITCH  # rad of turning from engaged to screwed down
-# Thread friction: high enough that pressing down (through the pitch's lever) cannot back-drive the nut
-# below ~250 N, low enough that a gripped twist turns it easily.
-THREAD_FRICTION = 0.2
 N_LEGS = 4
 FIXTURE_HEIGHT = 0.035
 FIXTURE_THICKNESS = 0.02
@@ -44,23 +37,15 @@ SOCKETS = np.array(
 )  # fmt: skip
 
 
-@dataclass(frozen=True)
-class SocketNames:
-    floor_geom: str
-    nut_body: str
-    slide_joint: str
-    spin_joint: str
+# One thread site per socket, its seat on the floor's top; any leg fits any socket by its bottom end.
+SOCKET_SITES = tuple(
+    ThreadSite(f"nut{j}", "tabletop", (float(x), float(y), FLOOR_TOP), floor_geom=f"socket{j}_floor")
+    for j, (x, y) in enumerate(SOCKETS)
+)
+LEGS = tuple(MatingPart(f"leg{i}", -LEG_HALF_LENGTH) for i in range(N_LEGS))
 
 
-def socket_names(j: int) -> SocketNames:
-    return SocketNames(f"socket{j}_floor", f"nut{j}", f"nut{j}_slide", f"nut{j}_spin")
-
-
-def weld_name(leg: int, socket: int) -> str:
-    return f"thread_leg{leg}_socket{socket}"
-
-
-def _octagon_ring(cx: float, cy: float, z0: float, z1: float, inner: float, wall: float, prefix: str) -> str:
+def octagon_ring(cx: float, cy: float, z0: float, z1: float, inner: float, wall: float, prefix: str) -> str:
     """Eight boxes whose inner faces are tangent to a circle of radius `inner`."""
     half_side = inner * np.tan(np.pi / 8) + wall * np.tan(np.pi / 8)
     r = inner + wall / 2
@@ -104,31 +89,37 @@ def _holed_plate() -> str:
 
 def _socket(j: int) -> str:
     cx, cy = SOCKETS[j]
-    names = socket_names(j)
-    in_plate = _octagon_ring(cx, cy, -PLATE_HALF, PLATE_HALF, HOLE_RADIUS, COLLAR_WALL, f"socket{j}_hole")
-    collar = _octagon_ring(
+    site = SOCKET_SITES[j]
+    in_plate = octagon_ring(cx, cy, -PLATE_HALF, PLATE_HALF, HOLE_RADIUS, COLLAR_WALL, f"socket{j}_hole")
+    collar = octagon_ring(
         cx, cy, PLATE_HALF, PLATE_HALF + COLLAR_HEIGHT, HOLE_RADIUS, COLLAR_WALL, f"socket{j}_collar"
     )
     floor_half = (FLOOR_TOP + PLATE_HALF) / 2
-    # The nut has no collision geometry; it only carries the thread's joints. Its small armature keeps the
-    # weld stiff against a leg's weight; frictionloss keeps the thread from being back-driven by a push.
     return f"""
 {in_plate}
 {collar}
-<geom name="{names.floor_geom}" class="floor" type="box"
+<geom name="{site.floor_geom}" class="floor" type="box"
       size="{HOLE_RADIUS:.5f} {HOLE_RADIUS:.5f} {floor_half:.5f}"
-      pos="{cx:.5f} {cy:.5f} {-PLATE_HALF + floor_half:.5f}"/>
-<body name="{names.nut_body}" pos="{cx:.5f} {cy:.5f} {FLOOR_TOP:.5f}">
-  <inertial pos="0 0 0" mass="0.02" diaginertia="1e-5 1e-5 1e-5"/>
-  <joint name="{names.slide_joint}" type="slide" axis="0 0 1" range="{-THREAD_TRAVEL:.5f} 0" armature="0.05"
-         damping="0.5"/>
-  <joint name="{names.spin_joint}" type="hinge" axis="0 0 1" range="{-THREAD_SPIN:.5f} 0" armature="0.001"
-         frictionloss="{THREAD_FRICTION}" damping="0.002"/>
+      pos="{cx:.5f} {cy:.5f} {-PLATE_HALF + floor_half:.5f}"/>{site.nut_xml()}"""
+
+
+def fixture_xml() -> str:
+    """The L-shaped fixture, a mocap body placed at reset. Its frame is its inner corner; the walls lie
+    behind (+x) and to the left (+y) of it."""
+    half_len = FIXTURE_LENGTH / 2
+    t = FIXTURE_THICKNESS / 2
+    fh = FIXTURE_HEIGHT / 2
+    return f"""
+<body name="fixture" mocap="true" pos="0.65 0.12 0">
+  <geom name="fixture_back" class="fixture" type="box" size="{t} {half_len} {fh}"
+        pos="{t} {-half_len + 2 * t} {fh}"/>
+  <geom name="fixture_side" class="fixture" type="box" size="{half_len} {t} {fh}"
+        pos="{-half_len + 2 * t} {t} {fh}"/>
 </body>"""
 
 
 def square_table_xml() -> PieceXML:
-    """Tabletop with four sockets, four legs, and the L-shaped fixture (a mocap body placed at reset)."""
+    """Tabletop with four sockets, four legs, and the fixture."""
     sockets = "\n".join(_socket(j) for j in range(4))
     legs = "\n".join(
         f"""
@@ -145,17 +136,6 @@ def square_table_xml() -> PieceXML:
 </body>"""
         for i in range(N_LEGS)
     )
-    half_len = FIXTURE_LENGTH / 2
-    t = FIXTURE_THICKNESS / 2
-    fh = FIXTURE_HEIGHT / 2
-    # The fixture's frame is its inner corner; the walls lie behind (+x) and to the left (+y) of it.
-    fixture = f"""
-<body name="fixture" mocap="true" pos="0.65 0.12 0">
-  <geom name="fixture_back" class="fixture" type="box" size="{t} {half_len} {fh}"
-        pos="{t} {-half_len + 2 * t} {fh}"/>
-  <geom name="fixture_side" class="fixture" type="box" size="{half_len} {t} {fh}"
-        pos="{-half_len + 2 * t} {t} {fh}"/>
-</body>"""
     tabletop = f"""
 <body name="tabletop" pos="0.5 0 {PLATE_HALF}">
   <freejoint name="tabletop_free"/>
@@ -165,15 +145,6 @@ def square_table_xml() -> PieceXML:
   {_holed_plate()}
   {sockets}
 </body>"""
-    welds = "\n".join(
-        f'<weld name="{weld_name(i, j)}" body1="{socket_names(j).nut_body}" body2="leg{i}" active="false" '
-        f'solref="0.004 1" solimp="0.99 0.999 0.001"/>'
-        for i in range(N_LEGS)
-        for j in range(4)
+    return PieceXML(
+        bodies=tabletop + fixture_xml() + legs, equalities=thread_equalities_xml(SOCKET_SITES, LEGS)
     )
-    threads = "\n".join(
-        f'<joint joint1="{socket_names(j).slide_joint}" joint2="{socket_names(j).spin_joint}" '
-        f'polycoef="0 {THREAD_PITCH / (2 * np.pi):.7f} 0 0 0" solref="0.004 1" solimp="0.99 0.999 0.001"/>'
-        for j in range(4)
-    )
-    return PieceXML(bodies=tabletop + fixture + legs, equalities=threads + "\n" + welds)

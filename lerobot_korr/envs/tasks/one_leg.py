@@ -19,7 +19,7 @@ LEG_SLOTS = np.array([[0.34, -0.23], [0.44, -0.23], [0.34, -0.33], [0.44, -0.33]
 MIN_LEG_SPACING = 0.075  # room for the open gripper's fingers between standing legs
 WALL_CLEARANCE = 0.003
 
-# Success tolerances on the leg's pose relative to its assembled pose in the tabletop frame.
+# Success tolerances on the leg's bottom end relative to its screwed-down pose in the socket's frame.
 SUCCESS_TOL = np.array([0.010, 0.005, 0.010])
 SUCCESS_AXIS_COS = 0.94
 SCREWED_FRACTION = 0.95
@@ -42,12 +42,12 @@ class SquareTableTask(Task):
     def bind(self, world: World) -> None:
         super().bind(world)
         m = world.model
-        self.threads = ScrewThreads(m, "tabletop", pieces.N_LEGS)
+        self.threads = ScrewThreads(m, pieces.SOCKET_SITES, pieces.LEGS)
         self.tabletop_qpos = m.jnt_qposadr[m.joint("tabletop_free").id]
         self.leg_qpos = [m.jnt_qposadr[m.joint(f"leg{i}_free").id] for i in range(pieces.N_LEGS)]
         self.fixture_mocap = m.body_mocapid[m.body("fixture").id]
         self.tabletop_id = m.body("tabletop").id
-        self.leg_ids = self.threads.legs
+        self.leg_ids = self.threads.bodies
 
     def reset(self, rng: np.random.Generator, level: RandomnessLevel) -> None:
         data = self.world.data
@@ -104,15 +104,10 @@ class OneLegTask(SquareTableTask):
 
     def assembled_leg(self) -> tuple[int, int] | None:
         """(leg, socket) of a leg screwed down within tolerance of its assembled pose, else None."""
-        data = self.world.data
-        for leg in np.flatnonzero(self.threads.engaged >= 0):
-            socket = int(self.threads.engaged[leg])
-            if self.threads.screw_fraction(data, socket) < SCREWED_FRACTION:
-                continue
-            bottom, axis = self.threads.leg_bottom_in_tabletop(data, leg)
-            target = np.array([*pieces.SOCKETS[socket], pieces.FLOOR_TOP - pieces.THREAD_TRAVEL])
-            if np.all(np.abs(bottom - target) <= SUCCESS_TOL) and axis[2] >= SUCCESS_AXIS_COS:
-                return int(leg), socket
+        data, threads = self.world.data, self.threads
+        for leg in np.flatnonzero(threads.engaged >= 0):
+            if threads.screwed_down(data, leg, SCREWED_FRACTION, SUCCESS_TOL, SUCCESS_AXIS_COS):
+                return int(leg), int(threads.engaged[leg])
         return None
 
     def is_success(self) -> bool:
