@@ -6,7 +6,7 @@ import pytest
 
 from lerobot_korr.envs import pieces
 from lerobot_korr.envs.furniture_env import FurnitureEnv
-from lerobot_korr.envs.thread import THREAD_PITCH
+from lerobot_korr.envs.thread import THREAD_PITCH, THREAD_TRAVEL
 
 
 def _seat_leg(env: FurnitureEnv, leg: int, socket: int, offset=(0.0, 0.0), lift: float = 0.0) -> None:
@@ -64,12 +64,20 @@ def test_pressing_down_does_not_screw_but_turning_does(env):
     _seat_leg(env, leg=0, socket=1)
     assert threads.engaged[0] == 1
     z0 = data.qpos[threads.slide_qpos[1]]
+    end0, _ = threads.end_in_site(data, 0, 1)
     _apply(env, 0, [0, 0, -50.0, 0, 0, 0], seconds=1.0)  # a hard 50 N push, no twist
-    assert threads.screw_fraction(data, 1) < 0.02
-    assert data.qpos[threads.slide_qpos[1]] - z0 > -0.001
-    # Counter-clockwise (unscrewing) torque at the top stop does nothing either.
+    # Neither turned nor descended (in either direction): under 0.5 % of a turn and 0.2 mm, 4 % of the travel.
+    assert abs(threads.screw_fraction(data, 1)) < 0.005
+    assert abs(data.qpos[threads.slide_qpos[1]] - z0) < 0.04 * THREAD_TRAVEL
+    end, _ = threads.end_in_site(data, 0, 1)
+    assert abs(end[2] - end0[2]) < 0.04 * THREAD_TRAVEL  # the leg itself, not only the nut
+    assert not env.furniture_task.is_success()
+    # Counter-clockwise (unscrewing) torque at the top stop does nothing either: the thread does not turn
+    # backwards past its stop.
     _apply(env, 0, [0, 0, 0, 0, 0, 0.5], seconds=0.5)
-    assert threads.screw_fraction(data, 1) < 0.02
+    assert abs(threads.screw_fraction(data, 1)) < 0.005
+    assert abs(data.qpos[threads.slide_qpos[1]] - z0) < 0.04 * THREAD_TRAVEL
+    assert not env.furniture_task.is_success()
     # A clockwise twist turns the thread, and the leg descends by the pitch per turn.
     _apply(env, 0, [0, 0, 0, 0, 0, -0.4], seconds=1.0)
     turned = -data.qpos[threads.spin_qpos[1]]
