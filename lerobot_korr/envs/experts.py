@@ -12,13 +12,16 @@ from collections.abc import Callable, Iterator
 import numpy as np
 
 from lerobot_korr.envs import pieces
+from lerobot_korr.envs import round_table_pieces as rt
 from lerobot_korr.envs.furniture_env import FurnitureEnv
 from lerobot_korr.envs.rotations import GRIPPER_DOWN, quat_yaw, rot6d_from_matrix, yaw_matrix
 from lerobot_korr.envs.tasks.one_leg import OneLegTask, ReachTask
+from lerobot_korr.envs.tasks.round_table import RoundTableTask
 
 OPEN = -1.0
 CLOSED = 1.0
 COLLAR_GRASP_HEIGHT = 0.045  # TCP height to grip a collar (2-4 cm) without the pads touching the plate
+PAD_CLEARANCE = COLLAR_GRASP_HEIGHT - 0.04  # the same, as TCP height above a collar's or hub's top
 GRASP_BELOW_TOP = 0.022  # TCP this far below a leg's top end: pads hold the top 4 cm
 CARRY_HEIGHT = 0.17
 TWIST = 1.8  # rad per regrasp
@@ -88,11 +91,17 @@ class Expert:
             yield self.action(self._target, self._yaw, self._grip if grip is None else grip)
 
     def seat(
-        self, end: Callable[[], np.ndarray], seat: Callable[[], np.ndarray], engaged: Callable[[], bool]
+        self,
+        end: Callable[[], np.ndarray],
+        seat: Callable[[], np.ndarray],
+        engaged: Callable[[], bool],
+        heights: tuple[float, float] = (0.05, 0.012),
     ) -> Iterator[np.ndarray]:
-        """With a part in hand, bring its mating end (`end()`, world) over a thread's seat (`seat()`), then
-        descend until the thread engages, correcting with the measured part pose all the way."""
-        for height, tol, budget in ((0.05, 0.004, 60), (0.012, 0.002, 40)):
+        """With a part in hand, bring its mating end (`end()`, world) over a thread's seat (`seat()`), first
+        `heights[0]` above it, then `heights[1]` above it and centred within 2 mm, then descend until the
+        thread engages, correcting with the measured part pose all the way. A mating end deep inside its
+        part (a base's hole) needs the second height above the part's lowest point."""
+        for height, tol, budget in ((heights[0], 0.004, 60), (heights[1], 0.002, 40)):
             for _ in range(budget):
                 tcp, _ = self.world.tcp_pose()
                 offset = tcp - end()
@@ -136,12 +145,9 @@ class Expert:
             yield from self.hold(5, grip=CLOSED)
 
 
-class OneLegExpert(Expert):
-    def __init__(self, env: FurnitureEnv, **kwargs):
-        super().__init__(env, **kwargs)
-        if not isinstance(env.furniture_task, OneLegTask):
-            raise ValueError(f"OneLegExpert needs the one_leg task, got {env.furniture_task.name}")
-        self.task: OneLegTask = env.furniture_task
+class FixtureExpert(Expert):
+    """Shared by the tasks whose tabletop is pushed into the fixture corner and whose parts screw on:
+    the task has `tabletop_id`, `fixture_mocap` and `threads`."""
 
     # --- true state -------------------------------------------------------------------------
     def tabletop(self) -> tuple[np.ndarray, float]:
@@ -151,44 +157,37 @@ class OneLegExpert(Expert):
     def corner(self) -> np.ndarray:
         return self.world.data.mocap_pos[self.task.fixture_mocap][:2].copy()
 
-    def leg_top(self, leg: int) -> np.ndarray:
+    def column_top(self, body: int, half_length: float) -> np.ndarray:
+        """The upper end of a standing cylinder's axis (a leg is symmetric end to end)."""
         d = self.world.data
-        body = self.task.leg_ids[leg]
         axis = d.xmat[body].reshape(3, 3)[:, 2]
         axis = axis if axis[2] >= 0 else -axis
-        return d.xpos[body] + pieces.LEG_HALF_LENGTH * axis
+        return d.xpos[body] + half_length * axis
 
-    def leg_bottom(self, leg: int) -> np.ndarray:
-        d = self.world.data
-        return 2 * d.xpos[self.task.leg_ids[leg]] - self.leg_top(leg)
+    def seat_world(self, site: int) -> np.ndarray:
+        """A thread site's seat in the world frame."""
+        threads, d = self.task.threads, self.world.data
+        host = threads.hosts[site]
+        return d.xpos[host] + d.xmat[host].reshape(3, 3) @ threads.site_pos[site]
 
-    def socket_world(self, socket: int) -> np.ndarray:
-        d = self.world.data
-        rot = d.xmat[self.task.tabletop_id].reshape(3, 3)
-        local = np.array([*pieces.SOCKETS[socket], pieces.FLOOR_TOP])
-        return d.xpos[self.task.tabletop_id] + rot @ local
+    def end_world(self, part: int) -> np.ndarray:
+        """A mating part's mating end in the world frame."""
+        threads, d = self.task.threads, self.world.data
+        body = threads.bodies[part]
+        return d.xpos[body] + threads.parts[part].end * d.xmat[body].reshape(3, 3)[:, 2]
 
-    # --- the script ---------------------------------------------------------------------------
-    def script(self) -> Iterator[np.ndarray]:
-        yield from self.place_tabletop()
-        socket = self.choose_socket()
-        leg = self.choose_leg(socket)
-        yield from self.pick(leg)
-        yield from self.insert(leg, socket)
-        yield from self.screw(leg, socket)
-        yield from self.move(self._target + [0, 0, 0.08], grip=OPEN)
-        while True:
-            yield from self.hold(1)
-
-    def place_tabletop(self) -> Iterator[np.ndarray]:
-        """Grip the tabletop by the collar nearest the robot, square it up away from the fixture, and slide
-        it flush into the fixture corner."""
+    # --- phases ---------------------------------------------------------------------------------
+    def push_into_corner(
+        self, collar: Callable[[], np.ndarray], half: float, sweep: float, square_up: bool
+    ) -> Iterator[np.ndarray]:
+        """Grip the tabletop by a collar (`collar()`, world), turn it square with the fixture walls if
+        `square_up` (a square plate; its corners sweep a circle of radius `sweep`, so clear of the walls),
+        and slide it flush into the fixture corner (`half`: the plate's half-width along x and y)."""
         centre, top_yaw = self.tabletop()
-        collar = int(np.argmin([np.linalg.norm(self.socket_world(j)[:2]) for j in range(4)]))
         hand_yaw = _wrap_quarter(top_yaw)
-        above = self.socket_world(collar)
+        above = collar()
         yield from self.move([above[0], above[1], 0.10], yaw=hand_yaw, grip=OPEN, tol=0.008)
-        above = self.socket_world(collar)
+        above = collar()
         yield from self.move([above[0], above[1], COLLAR_GRASP_HEIGHT], tol=0.004)
         yield from self.hold(6, grip=CLOSED)
 
@@ -198,13 +197,12 @@ class OneLegExpert(Expert):
         grip_local = yaw_matrix(top_yaw)[:2, :2].T @ (tcp[:2] - centre[:2])
         grip_yaw = self._yaw - top_yaw
         corner = self.corner()
-        # Turning sweeps the plate's corners through a circle: do it clear of the fixture walls.
-        sweep = pieces.TABLETOP_HALF * np.sqrt(2) + 0.012
+        final_yaw = top_yaw - _wrap_quarter(top_yaw) if square_up else top_yaw
         waypoints = [
             (np.minimum(centre[:2], corner - sweep), top_yaw),
-            (np.minimum(centre[:2], corner - sweep), top_yaw - _wrap_quarter(top_yaw)),
-            (corner - pieces.TABLETOP_HALF - 0.015, top_yaw - _wrap_quarter(top_yaw)),
-            (corner - pieces.TABLETOP_HALF + 0.003, top_yaw - _wrap_quarter(top_yaw)),
+            (np.minimum(centre[:2], corner - sweep), final_yaw),
+            (corner - half - 0.015, final_yaw),
+            (corner - half + 0.003, final_yaw),
         ]
         plate_xy, plate_yaw = centre[:2].copy(), top_yaw
         for goal_xy, goal_yaw in waypoints:
@@ -223,6 +221,70 @@ class OneLegExpert(Expert):
         lift[2] = 0.10
         yield from self.move(lift, tol=0.01)
 
+    def pick(
+        self, grasp: Callable[[], np.ndarray], width: float = 0.055, carry: float = CARRY_HEIGHT
+    ) -> Iterator[np.ndarray]:
+        """Open to `width` over a part's grasp point (`grasp()`, world), descend, grip and lift to `carry`."""
+        top = grasp()
+        yield from self.move([top[0], top[1], carry], yaw=TWIST_START, grip=grip_for_width(width), tol=0.01)
+        yield from self.move(grasp(), tol=0.003)
+        yield from self.hold(6, grip=CLOSED)
+        lifted = self._target.copy()
+        lifted[2] = carry
+        yield from self.move(lifted, tol=0.01)
+
+    def release(self, rise: float = 0.08) -> Iterator[np.ndarray]:
+        yield from self.move(self._target + [0, 0, rise], grip=OPEN)
+
+
+class OneLegExpert(FixtureExpert):
+    def __init__(self, env: FurnitureEnv, **kwargs):
+        super().__init__(env, **kwargs)
+        if not isinstance(env.furniture_task, OneLegTask):
+            raise ValueError(f"OneLegExpert needs the one_leg task, got {env.furniture_task.name}")
+        self.task: OneLegTask = env.furniture_task
+
+    def leg_top(self, leg: int) -> np.ndarray:
+        return self.column_top(self.task.leg_ids[leg], pieces.LEG_HALF_LENGTH)
+
+    def leg_bottom(self, leg: int) -> np.ndarray:
+        d = self.world.data
+        return 2 * d.xpos[self.task.leg_ids[leg]] - self.leg_top(leg)
+
+    def leg_grasp(self, leg: int) -> np.ndarray:
+        top = self.leg_top(leg)
+        return np.array([top[0], top[1], top[2] - GRASP_BELOW_TOP])
+
+    def socket_world(self, socket: int) -> np.ndarray:
+        d = self.world.data
+        rot = d.xmat[self.task.tabletop_id].reshape(3, 3)
+        local = np.array([*pieces.SOCKETS[socket], pieces.FLOOR_TOP])
+        return d.xpos[self.task.tabletop_id] + rot @ local
+
+    # --- the script ---------------------------------------------------------------------------
+    def script(self) -> Iterator[np.ndarray]:
+        collar = int(np.argmin([np.linalg.norm(self.socket_world(j)[:2]) for j in range(4)]))
+        yield from self.push_into_corner(
+            lambda: self.socket_world(collar),
+            pieces.TABLETOP_HALF,
+            sweep=pieces.TABLETOP_HALF * np.sqrt(2) + 0.012,
+            square_up=True,
+        )
+        socket = self.choose_socket()
+        leg = self.choose_leg(socket)
+        yield from self.pick(lambda: self.leg_grasp(leg))
+        yield from self.seat(
+            lambda: self.leg_bottom(leg),
+            lambda: self.socket_world(socket),
+            lambda: self.task.threads.engaged[leg] == socket,
+        )
+        yield from self.twist_in(
+            lambda: self.leg_grasp(leg), lambda: self.task.threads.screw_fraction(self.world.data, socket)
+        )
+        yield from self.release()
+        while True:
+            yield from self.hold(1)
+
     def choose_socket(self) -> int:
         """The socket farthest from the fixture walls, so the fingers have room."""
         corner = self.corner()
@@ -234,31 +296,55 @@ class OneLegExpert(Expert):
         dists = [np.linalg.norm(self.leg_top(i)[:2] - target) for i in range(pieces.N_LEGS)]
         return int(np.argmin(dists))
 
-    def pick(self, leg: int) -> Iterator[np.ndarray]:
-        top = self.leg_top(leg)
-        yield from self.move(
-            [top[0], top[1], CARRY_HEIGHT], yaw=TWIST_START, grip=grip_for_width(0.055), tol=0.01
-        )
-        top = self.leg_top(leg)
-        yield from self.move([top[0], top[1], top[2] - GRASP_BELOW_TOP], tol=0.003)
-        yield from self.hold(6, grip=CLOSED)
-        lifted = self._target.copy()
-        lifted[2] = CARRY_HEIGHT
-        yield from self.move(lifted, tol=0.01)
 
-    def insert(self, leg: int, socket: int) -> Iterator[np.ndarray]:
+class RoundTableExpert(FixtureExpert):
+    def __init__(self, env: FurnitureEnv, **kwargs):
+        super().__init__(env, **kwargs)
+        if not isinstance(env.furniture_task, RoundTableTask):
+            raise ValueError(f"RoundTableExpert needs the round_table task, got {env.furniture_task.name}")
+        self.task: RoundTableTask = env.furniture_task
+
+    def leg_grasp(self) -> np.ndarray:
+        top = self.column_top(self.task.leg_id, rt.LEG_HALF_LENGTH)
+        return np.array([top[0], top[1], top[2] - GRASP_BELOW_TOP])
+
+    def base_grasp(self) -> np.ndarray:
+        """Over the base's hub as over a tabletop collar: the pads hold the hub clear of the disc."""
+        d = self.world.data
+        axis = d.xmat[self.task.base_id].reshape(3, 3)[:, 2]
+        return d.xpos[self.task.base_id] + (rt.BASE_HALF + rt.BASE_HUB_HEIGHT + PAD_CLEARANCE) * axis
+
+    def fraction(self, site: int) -> float:
+        return self.task.threads.screw_fraction(self.world.data, site)
+
+    def script(self) -> Iterator[np.ndarray]:
+        task, threads = self.task, self.task.threads
+        # The hand grips the tabletop's hub (the leg's thread site) to push the plate; a disc needs no
+        # squaring.
+        yield from self.push_into_corner(
+            lambda: self.seat_world(0), rt.TABLETOP_RADIUS, sweep=rt.TABLETOP_RADIUS + 0.012, square_up=False
+        )
+        yield from self.pick(self.leg_grasp)
         yield from self.seat(
-            lambda: self.leg_bottom(leg),
-            lambda: self.socket_world(socket),
-            lambda: self.task.threads.engaged[leg] == socket,
+            lambda: self.end_world(task.LEG),
+            lambda: self.seat_world(0),
+            lambda: threads.engaged[task.LEG] == 0,
         )
-
-    def screw(self, leg: int, socket: int) -> Iterator[np.ndarray]:
-        def grasp() -> np.ndarray:
-            top = self.leg_top(leg)
-            return np.array([top[0], top[1], top[2] - GRASP_BELOW_TOP])
-
-        yield from self.twist_in(grasp, lambda: self.task.threads.screw_fraction(self.world.data, socket))
+        yield from self.twist_in(self.leg_grasp, lambda: self.fraction(0))
+        yield from self.release()
+        yield from self.pick(self.base_grasp, width=0.065)
+        # The leg's top end meets the cap 2.7 cm up the base's hole: hover with the disc clear of it.
+        clear = rt.BASE_SEAT + rt.BASE_HALF + 0.008
+        yield from self.seat(
+            lambda: self.end_world(task.BASE),
+            lambda: self.seat_world(1),
+            lambda: threads.engaged[task.BASE] == 1,
+            heights=(clear + 0.03, clear),
+        )
+        yield from self.twist_in(self.base_grasp, lambda: self.fraction(1), open_width=0.065)
+        yield from self.release()
+        while True:
+            yield from self.hold(1)
 
 
 class ReachExpert(Expert):
@@ -279,7 +365,7 @@ def _wrap_quarter(angle: float) -> float:
     return (angle + np.pi / 4) % (np.pi / 2) - np.pi / 4
 
 
-EXPERTS = {"one_leg": OneLegExpert, "reach": ReachExpert}
+EXPERTS = {"one_leg": OneLegExpert, "round_table": RoundTableExpert, "reach": ReachExpert}
 
 
 def make_expert(env: FurnitureEnv) -> Expert:

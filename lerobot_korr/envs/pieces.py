@@ -45,7 +45,16 @@ SOCKET_SITES = tuple(
 LEGS = tuple(MatingPart(f"leg{i}", -LEG_HALF_LENGTH) for i in range(N_LEGS))
 
 
-def octagon_ring(cx: float, cy: float, z0: float, z1: float, inner: float, wall: float, prefix: str) -> str:
+def octagon_ring(
+    cx: float,
+    cy: float,
+    z0: float,
+    z1: float,
+    inner: float,
+    wall: float,
+    prefix: str,
+    geom_class: str = "shell",
+) -> str:
     """Eight boxes whose inner faces are tangent to a circle of radius `inner`."""
     half_side = inner * np.tan(np.pi / 8) + wall * np.tan(np.pi / 8)
     r = inner + wall / 2
@@ -54,11 +63,18 @@ def octagon_ring(cx: float, cy: float, z0: float, z1: float, inner: float, wall:
     for k in range(8):
         a = k * np.pi / 4
         geoms.append(
-            f'<geom name="{prefix}_{k}" class="shell" type="box" '
+            f'<geom name="{prefix}_{k}" class="{geom_class}" type="box" '
             f'size="{wall / 2:.5f} {half_side:.5f} {hz:.5f}" '
             f'pos="{cx + r * np.cos(a):.5f} {cy + r * np.sin(a):.5f} {zc:.5f}" euler="0 0 {a:.5f}"/>'
         )
     return "\n".join(geoms)
+
+
+def cylinder_inertial(mass: float, radius: float, half_length: float) -> str:
+    """A solid cylinder's `<inertial>` about its centre, axis z."""
+    side = mass * (3 * radius**2 + (2 * half_length) ** 2) / 12
+    axial = mass * radius**2 / 2
+    return f'<inertial pos="0 0 0" mass="{mass}" diaginertia="{side:.3e} {side:.3e} {axial:.3e}"/>'
 
 
 def _holed_plate() -> str:
@@ -125,10 +141,7 @@ def square_table_xml() -> PieceXML:
         f"""
 <body name="leg{i}" pos="{0.3 + 0.08 * i:.3f} -0.25 {LEG_HALF_LENGTH}">
   <freejoint name="leg{i}_free"/>
-  <inertial pos="0 0 0" mass="{LEG_MASS}"
-            diaginertia="{LEG_MASS * (3 * LEG_RADIUS**2 + (2 * LEG_HALF_LENGTH) ** 2) / 12:.3e}
-                         {LEG_MASS * (3 * LEG_RADIUS**2 + (2 * LEG_HALF_LENGTH) ** 2) / 12:.3e}
-                         {LEG_MASS * LEG_RADIUS**2 / 2:.3e}"/>
+  {cylinder_inertial(LEG_MASS, LEG_RADIUS, LEG_HALF_LENGTH)}
   <geom name="leg{i}_geom" class="part" type="cylinder" size="{LEG_RADIUS} {LEG_HALF_LENGTH}"
         rgba="0.80 0.62 0.40 1"/>
   <geom name="leg{i}_mark" type="box" size="0.002 0.006 0.03" pos="{LEG_RADIUS} 0 0.01" contype="0"
