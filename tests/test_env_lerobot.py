@@ -53,7 +53,7 @@ def test_ready_env_configs_parse(path):
 
 
 def test_config_refuses_unknown_names():
-    with pytest.raises(ValueError, match="valid tasks"):
+    with pytest.raises(ValueError, match="valid tasks: one_leg, round_table, reach"):
         FurnitureEnvConfig(task="chair")
     with pytest.raises(ValueError, match="valid levels"):
         FurnitureEnvConfig(randomness="extreme")
@@ -80,15 +80,17 @@ def test_collect_refuses_an_unknown_render_quality_before_writing(tmp_path):
     assert not (tmp_path / "ds").exists()
 
 
-def test_lerobot_make_env_builds_a_working_vector_env():
-    cfg = make_env_config("furniture", task="one_leg", randomness="low", episode_length=5)
+@pytest.mark.parametrize(("task", "env_dim"), [("one_leg", 42), ("round_table", 28)])
+def test_lerobot_make_env_builds_a_working_vector_env(task, env_dim):
+    cfg = make_env_config("furniture", task=task, randomness="low", episode_length=5)
+    assert cfg.features["environment_state"].shape == (env_dim,)
     envs = make_env(cfg, n_envs=2)
     vec = envs["furniture"][0]
     obs, info = vec.reset(seed=[0, 1])
     batch = preprocess_observation(obs)
     assert batch["observation.state"].shape == (2, 16)
-    assert batch["observation.environment_state"].shape == (2, 42)
-    assert list(vec.call("task")) == ["one_leg", "one_leg"]
+    assert batch["observation.environment_state"].shape == (2, env_dim)
+    assert list(vec.call("task")) == [task, task]
     assert vec.call("_max_episode_steps")[0] == 5
     action = np.concatenate([obs["agent_pos"][:, :9], -np.ones((2, 1))], axis=1)
     for _ in range(5):
@@ -256,10 +258,11 @@ def test_plugin_discovery_registers_the_env_type_in_a_fresh_process():
 
 
 @pytest.mark.slow
-def test_stock_lerobot_eval_runs_a_diffusion_policy_on_async_furniture_envs(tmp_path):
+@pytest.mark.parametrize(("task", "env_dim"), [("one_leg", 42), ("round_table", 28)])
+def test_stock_lerobot_eval_runs_a_diffusion_policy_on_async_furniture_envs(tmp_path, task, env_dim):
     from policy_fixtures import make_diffusion_base
 
-    base = make_diffusion_base(tmp_path / "dp")
+    base = make_diffusion_base(tmp_path / "dp", env_dim=env_dim)
     out = tmp_path / "eval"
     cli = Path(sys.executable).parent / "lerobot-eval"
     subprocess.run(
@@ -268,7 +271,7 @@ def test_stock_lerobot_eval_runs_a_diffusion_policy_on_async_furniture_envs(tmp_
             f"--policy.path={base}",
             "--policy.device=cpu",
             "--env.type=furniture",
-            "--env.task=one_leg",
+            f"--env.task={task}",
             "--env.episode_length=10",
             "--eval.n_episodes=4",
             "--eval.batch_size=4",

@@ -31,6 +31,8 @@ THREAD_FRICTION = 0.2
 # maximum) by 0.08 mm.
 EQUALITY_SOFTNESS = 'solref="0.004 1" solimp="0.9999 0.9999 0.001"'
 FRICTION_SOFTNESS = 'solreffriction="0.004 1" solimpfriction="0.9999 0.9999 0.001"'
+# The ends of the thread as stiff: at the default softness a 0.5 N*m twist turned it 0.35 rad past its stop.
+LIMIT_SOFTNESS = 'solreflimit="0.004 1" solimplimit="0.9999 0.9999 0.001"'
 
 
 @dataclass(frozen=True)
@@ -78,10 +80,10 @@ class ThreadSite:
 <body name="{self.name}" pos="{x:.5f} {y:.5f} {z:.5f}"{frame}>
   <inertial pos="0 0 0" mass="0.02" diaginertia="1e-5 1e-5 1e-5"/>
   <joint name="{self.slide_joint}" type="slide" axis="0 0 1" range="{-self.travel:.5f} 0" armature="0.05"
-         damping="0.5"/>
+         damping="0.5" {LIMIT_SOFTNESS}/>
   <joint name="{self.spin_joint}" type="hinge" axis="0 0 1" range="{-self.spin:.5f} 0" armature="0.001"
          frictionloss="{THREAD_FRICTION}" damping="0.002"
-         {FRICTION_SOFTNESS}/>
+         {FRICTION_SOFTNESS} {LIMIT_SOFTNESS}/>
 </body>"""
 
 
