@@ -1,12 +1,16 @@
 """Env throughput against bare physics, and vector envs against a single env, measured in one run.
 
     python benchmarks/bench_env.py [--steps 200] [--chunk 10] [--rounds 60] [--envs-per-worker 4]
+        [--tasks one_leg round_table reach]
 
-Replays one expert episode's actions (one_leg, seed 0) so every variant does the same physics:
-- bare: `mj_step` x 50 substeps per control step, with the recorded joint targets (no IK, no obs);
-- env: `FurnitureEnv.step` (IK + physics + thread + observation);
-- vector: `BatchedVectorEnv` on all cores (the calling process steps a share); for comparison the
-  same with the caller only waiting, and gymnasium's AsyncVectorEnv with one env per process;
+Replays one expert episode's actions (seed 0, randomness low) per task so every variant does the same
+physics:
+- bare: `mj_step` x 50 substeps per control step, with the recorded joint targets (no IK, no obs),
+  for every task;
+- env: `FurnitureEnv.step` (IK + physics + thread + observation), for every task;
+- vector (the first task only): `BatchedVectorEnv` on all cores (the calling process steps a share);
+  for comparison the same with the caller only waiting, and gymnasium's AsyncVectorEnv with one env
+  per process;
 - ceiling: one single env per core in its own process, synchronized once per chunk, not per step
   (what the cores give with no handoff cost at all).
 Targets on 2 cores: env <= 1.5x bare; batched vector >= 1.6x single env.
@@ -29,11 +33,12 @@ import numpy as np
 from lerobot_korr.envs import GYM_ID, FurnitureEnvConfig, make_vector_env
 from lerobot_korr.envs.experts import make_expert
 from lerobot_korr.envs.furniture_env import N_SUBSTEPS, FurnitureEnv
+from lerobot_korr.envs.tasks import TASKS
 from lerobot_korr.envs.vector import BatchedVectorEnv, FurnitureEnvFactory
 
 
-def record(steps: int) -> tuple[np.ndarray, np.ndarray]:
-    env = FurnitureEnv()
+def record(task: str, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    env = FurnitureEnv(task=task)
     env.reset(seed=0)
     expert = make_expert(env)
     expert.reset()
@@ -48,8 +53,8 @@ def record(steps: int) -> tuple[np.ndarray, np.ndarray]:
 class Bare:
     """Physics only: the recorded joint targets fed to `mj_step`, plus the thread's bookkeeping."""
 
-    def __init__(self, ctrls: np.ndarray):
-        self.env, self.ctrls = FurnitureEnv(), ctrls
+    def __init__(self, ctrls: np.ndarray, task: str):
+        self.env, self.ctrls = FurnitureEnv(task=task), ctrls
 
     def reset(self) -> None:
         self.env.reset(seed=0)
@@ -68,8 +73,8 @@ class Bare:
 
 
 class Single:
-    def __init__(self, actions: np.ndarray):
-        self.env, self.actions = FurnitureEnv(), actions
+    def __init__(self, actions: np.ndarray, task: str = "one_leg"):
+        self.env, self.actions = FurnitureEnv(task=task), actions
 
     def reset(self) -> None:
         self.env.reset(seed=0)
@@ -170,21 +175,25 @@ def main() -> None:
     parser.add_argument("--chunk", type=int, default=10, help="control steps per variant per round")
     parser.add_argument("--rounds", type=int, default=60)
     parser.add_argument("--envs-per-worker", type=int, default=4)
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     args = parser.parse_args()
     if not 1 <= args.chunk <= args.steps:
         parser.error("--chunk must be between 1 and --steps")
     cores = os.cpu_count() or 1
     n_envs = cores * args.envs_per_worker
-    cfg = FurnitureEnvConfig()
-    actions, ctrls = record(args.steps)
+    cfg = FurnitureEnvConfig(task=args.tasks[0])
+    recorded = {task: record(task, args.steps) for task in args.tasks}
+    actions = recorded[args.tasks[0]][0]
 
     def gym_env() -> gym.Env:
         return gym.make(GYM_ID, **cfg.gym_kwargs)
 
     factories: list[Callable[[], gym.Env]] = [FurnitureEnvFactory(cfg.gym_kwargs) for _ in range(n_envs)]
-    variants = {
-        "bare": Bare(ctrls),
-        "single": Single(actions),
+    variants: dict[str, object] = {}
+    for task, (task_actions, ctrls) in recorded.items():
+        variants[f"bare {task}"] = Bare(ctrls, task)
+        variants[f"single {task}"] = Single(task_actions, task)
+    variants |= {
         "batched": Vector(make_vector_env(cfg, n_envs, num_workers=cores), actions),
         "batched_idle_caller": Vector(
             BatchedVectorEnv(factories, num_workers=cores, step_in_caller=False), actions
@@ -208,37 +217,46 @@ def main() -> None:
         return float(np.median(np.array(rates[num]) / np.array(rates[den])))
 
     print(
-        f"machine: {cores} cores; one_leg low, {args.rounds} rounds of {args.chunk} control steps "
+        f"machine: {cores} cores; randomness low, {args.rounds} rounds of {args.chunk} control steps "
         f"({N_SUBSTEPS} physics substeps each) per variant; medians over rounds"
     )
-    rows = [
-        ("bare mj_step (same sim time)", "bare", "control steps/s"),
-        ("FurnitureEnv.step", "single", f"cost {ratio('bare', 'single'):.2f}x bare (target <= 1.5x)"),
+    rows = []
+    for task in args.tasks:
+        rows += [
+            (f"{task}: bare mj_step (same sim time)", f"bare {task}", "control steps/s"),
+            (
+                f"{task}: FurnitureEnv.step",
+                f"single {task}",
+                f"cost {ratio(f'bare {task}', f'single {task}'):.2f}x bare (target <= 1.5x)",
+            ),
+        ]
+    first = f"single {args.tasks[0]}"
+    rows += [
         (
-            f"BatchedVectorEnv {n_envs} envs, {cores} procs",
+            f"{args.tasks[0]}: BatchedVectorEnv {n_envs} envs, {cores} procs",
             "batched",
-            f"{ratio('batched', 'single'):.2f}x single (target >= 1.6x)",
+            f"{ratio('batched', first):.2f}x single (target >= 1.6x)",
         ),
         (
             f"  same, {cores} workers + idle caller",
             "batched_idle_caller",
-            f"{ratio('batched_idle_caller', 'single'):.2f}x single",
+            f"{ratio('batched_idle_caller', first):.2f}x single",
         ),
         (
             f"AsyncVectorEnv {n_envs} envs, {n_envs} procs",
             "per_process",
-            f"{ratio('per_process', 'single'):.2f}x single",
+            f"{ratio('per_process', first):.2f}x single",
         ),
         (
             f"ceiling: {cores} single envs, unsynchronized",
             "free_running",
-            f"{ratio('free_running', 'single'):.2f}x single",
+            f"{ratio('free_running', first):.2f}x single",
         ),
     ]
     for label, name, note in rows:
-        unit = "" if name == "bare" else "steps/s  "
+        unit = "" if name.startswith("bare") else "steps/s  "
         print(f"{label:<42}: {rate(name):7.1f} {unit}{note}")
-    spread = np.percentile(np.array(rates["batched"]) / np.array(rates["single"]), [25, 75])
+    spread = np.percentile(np.array(rates["batched"]) / np.array(rates[first]), [25, 75])
     print(f"BatchedVectorEnv / single, middle half of the rounds: {spread[0]:.2f}-{spread[1]:.2f}x")
     print(f"BatchedVectorEnv reaches {ratio('batched', 'free_running'):.0%} of the ceiling")
 

@@ -49,8 +49,9 @@ def test_observation_layout_matches_the_world():
         np.testing.assert_allclose(np.linalg.norm(row[3:]), 1.0, atol=1e-5)
 
 
-def test_same_seed_same_trajectory_and_different_seed_differs():
-    env_a, env_b = FurnitureEnv(), FurnitureEnv()
+@pytest.mark.parametrize("task", ["one_leg", "round_table"])
+def test_same_seed_same_trajectory_and_different_seed_differs(task):
+    env_a, env_b = FurnitureEnv(task=task), FurnitureEnv(task=task)
     a = _rollout(env_a, seed=7, steps=40)
     b = _rollout(env_b, seed=7, steps=40)
     np.testing.assert_array_equal(a, b)
@@ -91,6 +92,42 @@ def test_expert_completes_one_leg(seed):
     assert env.world.data.qpos[threads.slide_qpos[socket]] < -0.8 * THREAD_TRAVEL
 
 
+def test_round_table_check_env_and_state_layout():
+    env = FurnitureEnv(task="round_table")
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=4)
+    assert obs["agent_pos"].shape == (16,) and env.action_space.shape == (10,)
+    assert env.furniture_task.state_bodies == ("tabletop", "leg", "base", "fixture")
+    state = obs["environment_state"].reshape(4, 7)
+    for row, body in zip(state, env.furniture_task.state_bodies, strict=True):
+        bid = env.world.model.body(body).id
+        np.testing.assert_allclose(row[:3], env.world.data.xpos[bid], atol=1e-6)
+        np.testing.assert_allclose(row[3:], env.world.data.xquat[bid], atol=1e-6)
+    assert env.episode_length == 1000 and env.task == "round_table"
+
+
+def test_expert_completes_round_table_with_a_reward_per_assembly():
+    env = FurnitureEnv(task="round_table", randomness="low")
+    obs, info = env.reset(seed=0)
+    expert = make_expert(env)
+    expert.reset()
+    rewarded = []
+    for step in range(1, env.episode_length + 1):
+        obs, reward, terminated, truncated, info = env.step(expert.act())
+        assert "is_success" in info
+        if reward:
+            rewarded.append((step, reward, info["is_success"]))
+        if terminated or truncated:
+            break
+    assert info["is_success"] and terminated and step < env.episode_length
+    # The leg, then the base: one reward each, success (and termination) only with the second.
+    assert [(r, s) for _, r, s in rewarded] == [(1.0, False), (1.0, True)] and rewarded[1][0] == step
+    threads = env.furniture_task.threads
+    for site in range(2):  # both took real turning, each part went down its thread
+        assert env.world.data.qpos[threads.spin_qpos[site]] < -0.95 * 2 * np.pi
+        assert env.world.data.qpos[threads.slide_qpos[site]] < -0.8 * THREAD_TRAVEL
+
+
 def test_reach_expert_and_truncation_at_the_cap():
     env = FurnitureEnv(task="reach", episode_length=40)
     obs, _ = env.reset(seed=0)
@@ -109,7 +146,7 @@ def test_reach_expert_and_truncation_at_the_cap():
 
 
 def test_unknown_task_and_level_list_valid_ones():
-    with pytest.raises(ValueError, match="valid tasks: one_leg, reach"):
+    with pytest.raises(ValueError, match="valid tasks: one_leg, round_table, reach"):
         FurnitureEnv(task="chair")
     with pytest.raises(ValueError, match="valid levels: low, med, high"):
         FurnitureEnv(randomness="extreme")

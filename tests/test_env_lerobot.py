@@ -308,3 +308,20 @@ def test_dataset_with_camera_images(tmp_path):
     frame = ds[summary["frames"] - 1]
     assert frame["observation.image"].shape == (3, 48, 64)
     assert float(frame["observation.image"].std()) > 0.02
+
+
+@pytest.mark.slow
+def test_round_table_expert_dataset(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "round_table"
+    cfg = CollectConfig(
+        task="round_table", num_episodes=1, repo_id="local/round_table_test", root=str(root), num_workers=1
+    )
+    summary = collect(cfg)
+    assert summary["success_rate"] == 1.0 and summary["kept"] == 1
+    ds = LeRobotDataset("local/round_table_test", root=root)
+    assert ds.features["observation.environment_state"]["shape"] == (28,)
+    assert ds.features["action"]["shape"] == (10,)
+    last = ds[ds.num_frames - 1]
+    assert bool(last["next.success"]) and bool(last["next.done"])

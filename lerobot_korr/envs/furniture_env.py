@@ -9,13 +9,14 @@ Observation (dict):
 - `agent_pos` (16): gripper-centre position 3, 6D rotation 6, linear velocity 3, angular velocity 3
   (world frame), gripper width 1.
 - `environment_state` (7 per body): position 3 + quaternion 4 (w first) of the task's `state_bodies`;
-  one_leg: tabletop, leg0, leg1, leg2, leg3, fixture (42).
+  one_leg: tabletop, leg0, leg1, leg2, leg3, fixture (42); round_table: tabletop, leg, base, fixture (28).
 - `pixels` (H, W, 3 uint8), only with `obs_type="pixels_state"`.
 
 `render_quality` applies to `pixels` and `render()` alike: "fast" (default: no shadows or anti-aliasing,
 12x cheaper when OpenGL runs on the CPU) or "pretty" (shadows, 4x multisampling).
 
-`info["is_success"]` is set on every step; reward is sparse (1.0 on success, which also terminates).
+`info["is_success"]` is set on every step; reward is sparse, the task's (1.0 on the step each assembly is
+first completed); success terminates.
 """
 
 from __future__ import annotations

@@ -33,13 +33,13 @@ ACTION_NAMES = [*("x", "y", "z"), *(f"rot6d_{i}" for i in range(6)), "gripper"]
 
 @dataclass
 class CollectConfig:
-    # Furniture task (one_leg, reach) and randomness level (low, med, high).
+    # Furniture task (one_leg, round_table, reach) and randomness level (low, med, high).
     task: str = "one_leg"
     randomness: str = "low"
     # Disturbance forces on the parts while the expert works.
     disturbance: bool = False
     num_episodes: int = 50
-    # Episode cap in control steps; None takes the task's (700 for one_leg).
+    # Episode cap in control steps; None takes the task's (700 for one_leg, 1000 for round_table).
     episode_length: int | None = None
     # Episode i is reset with seed `seed + i`.
     seed: int = 0

@@ -43,7 +43,7 @@ class Task(abc.ABC):
     def is_success(self) -> bool: ...
 
     def reward(self, success: bool) -> float:
-        """Sparse: 1.0 on the step the task completes."""
+        """Sparse: 1.0 on the step the task completes (tasks of several assemblies reward each)."""
         return 1.0 if success else 0.0
 
     def environment_state(self) -> np.ndarray:
