@@ -147,7 +147,17 @@ class Expert:
 
 class FixtureExpert(Expert):
     """Shared by the tasks whose tabletop is pushed into the fixture corner and whose parts screw on:
-    the task has `tabletop_id`, `fixture_mocap` and `threads`."""
+    the task (of type `task_type`) has `tabletop_id`, `fixture_mocap` and `threads`."""
+
+    task_type: type
+
+    def __init__(self, env: FurnitureEnv, **kwargs):
+        super().__init__(env, **kwargs)
+        if not isinstance(env.furniture_task, self.task_type):
+            raise ValueError(
+                f"{type(self).__name__} needs the {self.task_type.name} task, got {env.furniture_task.name}"
+            )
+        self.task = env.furniture_task
 
     # --- true state -------------------------------------------------------------------------
     def tabletop(self) -> tuple[np.ndarray, float]:
@@ -238,11 +248,8 @@ class FixtureExpert(Expert):
 
 
 class OneLegExpert(FixtureExpert):
-    def __init__(self, env: FurnitureEnv, **kwargs):
-        super().__init__(env, **kwargs)
-        if not isinstance(env.furniture_task, OneLegTask):
-            raise ValueError(f"OneLegExpert needs the one_leg task, got {env.furniture_task.name}")
-        self.task: OneLegTask = env.furniture_task
+    task_type = OneLegTask
+    task: OneLegTask
 
     def leg_top(self, leg: int) -> np.ndarray:
         return self.column_top(self.task.leg_ids[leg], pieces.LEG_HALF_LENGTH)
@@ -298,11 +305,8 @@ class OneLegExpert(FixtureExpert):
 
 
 class RoundTableExpert(FixtureExpert):
-    def __init__(self, env: FurnitureEnv, **kwargs):
-        super().__init__(env, **kwargs)
-        if not isinstance(env.furniture_task, RoundTableTask):
-            raise ValueError(f"RoundTableExpert needs the round_table task, got {env.furniture_task.name}")
-        self.task: RoundTableTask = env.furniture_task
+    task_type = RoundTableTask
+    task: RoundTableTask
 
     def leg_grasp(self) -> np.ndarray:
         top = self.column_top(self.task.leg_id, rt.LEG_HALF_LENGTH)

@@ -77,6 +77,20 @@ def cylinder_inertial(mass: float, radius: float, half_length: float) -> str:
     return f'<inertial pos="0 0 0" mass="{mass}" diaginertia="{side:.3e} {side:.3e} {axial:.3e}"/>'
 
 
+def leg_xml(name: str, xy: str, radius: float, half_length: float, mass: float, inside: str = "") -> str:
+    """A free-standing leg: a cylinder along its z with a dark stripe that shows its turning, standing at
+    `xy` (reset moves it); `inside` adds child MJCF (a thread site's nut)."""
+    return f"""
+<body name="{name}" pos="{xy} {half_length}">
+  <freejoint name="{name}_free"/>
+  {cylinder_inertial(mass, radius, half_length)}
+  <geom name="{name}_geom" class="part" type="cylinder" size="{radius} {half_length}"
+        rgba="0.80 0.62 0.40 1"/>
+  <geom name="{name}_mark" type="box" size="0.002 0.006 0.03" pos="{radius} 0 0.01" contype="0"
+        conaffinity="0" rgba="0.35 0.25 0.15 1"/>{inside}
+</body>"""
+
+
 def _holed_plate() -> str:
     """The plate as boxes around four square openings; octagon rings inside them make the holes round."""
     h = TABLETOP_HALF
@@ -138,15 +152,7 @@ def square_table_xml() -> PieceXML:
     """Tabletop with four sockets, four legs, and the fixture."""
     sockets = "\n".join(_socket(j) for j in range(4))
     legs = "\n".join(
-        f"""
-<body name="leg{i}" pos="{0.3 + 0.08 * i:.3f} -0.25 {LEG_HALF_LENGTH}">
-  <freejoint name="leg{i}_free"/>
-  {cylinder_inertial(LEG_MASS, LEG_RADIUS, LEG_HALF_LENGTH)}
-  <geom name="leg{i}_geom" class="part" type="cylinder" size="{LEG_RADIUS} {LEG_HALF_LENGTH}"
-        rgba="0.80 0.62 0.40 1"/>
-  <geom name="leg{i}_mark" type="box" size="0.002 0.006 0.03" pos="{LEG_RADIUS} 0 0.01" contype="0"
-        conaffinity="0" rgba="0.35 0.25 0.15 1"/>
-</body>"""
+        leg_xml(f"leg{i}", f"{0.3 + 0.08 * i:.3f} -0.25", LEG_RADIUS, LEG_HALF_LENGTH, LEG_MASS)
         for i in range(N_LEGS)
     )
     tabletop = f"""

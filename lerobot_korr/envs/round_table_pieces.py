@@ -15,7 +15,7 @@ disc into the hub and is closed by a cap, which holds the leg's top end until th
 
 from __future__ import annotations
 
-from lerobot_korr.envs.pieces import COLLAR_WALL, cylinder_inertial, fixture_xml, octagon_ring
+from lerobot_korr.envs.pieces import COLLAR_WALL, fixture_xml, leg_xml, octagon_ring
 from lerobot_korr.envs.thread import THREAD_TRAVEL, MatingPart, ThreadSite, thread_equalities_xml
 from lerobot_korr.envs.world import PieceXML
 
@@ -66,16 +66,8 @@ def _tabletop() -> str:
 </body>"""
 
 
-def _leg() -> str:
-    return f"""
-<body name="leg" pos="0.35 -0.25 {LEG_HALF_LENGTH}">
-  <freejoint name="leg_free"/>
-  {cylinder_inertial(LEG_MASS, LEG_RADIUS, LEG_HALF_LENGTH)}
-  <geom name="leg_geom" class="part" type="cylinder" size="{LEG_RADIUS} {LEG_HALF_LENGTH}"
-        rgba="0.80 0.62 0.40 1"/>
-  <geom name="leg_mark" type="box" size="0.002 0.006 0.03" pos="{LEG_RADIUS} 0 0.01" contype="0"
-        conaffinity="0" rgba="0.35 0.25 0.15 1"/>{LEG_TOP_SITE.nut_xml()}
-</body>"""
+def _leg_xml() -> str:
+    return leg_xml("leg", "0.35 -0.25", LEG_RADIUS, LEG_HALF_LENGTH, LEG_MASS, inside=LEG_TOP_SITE.nut_xml())
 
 
 def _base() -> str:
@@ -99,6 +91,6 @@ def _base() -> str:
 def round_table_xml() -> PieceXML:
     """The tabletop, leg and base, the fixture, and the two threads."""
     return PieceXML(
-        bodies=_tabletop() + fixture_xml() + _leg() + _base(),
+        bodies=_tabletop() + fixture_xml() + _leg_xml() + _base(),
         equalities=thread_equalities_xml(SITES, PARTS),
     )
