@@ -45,8 +45,18 @@ SOCKET_SITES = tuple(
 LEGS = tuple(MatingPart(f"leg{i}", -LEG_HALF_LENGTH) for i in range(N_LEGS))
 
 
-def octagon_ring(cx: float, cy: float, z0: float, z1: float, inner: float, wall: float, prefix: str) -> str:
-    """Eight boxes whose inner faces are tangent to a circle of radius `inner`."""
+def octagon_ring(
+    cx: float,
+    cy: float,
+    z0: float,
+    z1: float,
+    inner: float,
+    wall: float,
+    prefix: str,
+    attrs: str = 'class="shell"',
+) -> str:
+    """Eight boxes whose inner faces are tangent to a circle of radius `inner`; `attrs` are the geoms'
+    class and any other attributes."""
     half_side = inner * np.tan(np.pi / 8) + wall * np.tan(np.pi / 8)
     r = inner + wall / 2
     zc, hz = (z0 + z1) / 2, (z1 - z0) / 2
@@ -54,7 +64,7 @@ def octagon_ring(cx: float, cy: float, z0: float, z1: float, inner: float, wall:
     for k in range(8):
         a = k * np.pi / 4
         geoms.append(
-            f'<geom name="{prefix}_{k}" class="shell" type="box" '
+            f'<geom name="{prefix}_{k}" {attrs} type="box" '
             f'size="{wall / 2:.5f} {half_side:.5f} {hz:.5f}" '
             f'pos="{cx + r * np.cos(a):.5f} {cy + r * np.sin(a):.5f} {zc:.5f}" euler="0 0 {a:.5f}"/>'
         )

@@ -47,6 +47,7 @@ class ThreadSite:
     floor_geom: str | None = None  # what a part rests on until it engages; removed on engagement
     pitch: float = THREAD_PITCH
     travel: float = THREAD_TRAVEL
+    friction: float = THREAD_FRICTION  # N*m on the spin: what a twist must overcome, and a push cannot
     tolerance: EngageTolerance = field(default_factory=EngageTolerance)
 
     @property
@@ -76,7 +77,7 @@ class ThreadSite:
   <joint name="{self.slide_joint}" type="slide" axis="0 0 1" range="{-self.travel:.5f} 0" armature="0.05"
          damping="0.5"/>
   <joint name="{self.spin_joint}" type="hinge" axis="0 0 1" range="{-self.spin:.5f} 0" armature="0.001"
-         frictionloss="{THREAD_FRICTION}" damping="0.002"/>
+         frictionloss="{self.friction}" damping="0.002"/>
 </body>"""
 
 

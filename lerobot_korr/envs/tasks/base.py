@@ -7,6 +7,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from lerobot_korr.envs import franka
 from lerobot_korr.envs.randomness import RandomnessLevel
 from lerobot_korr.envs.world import PieceXML, World
 
@@ -35,6 +36,20 @@ class Task(abc.ABC):
     @abc.abstractmethod
     def reset(self, rng: np.random.Generator, level: RandomnessLevel) -> None:
         """Place the pieces and the arm (qpos of the world's data; the env runs mj_forward after)."""
+
+    def set_free_pose(self, body: str, pos, quat) -> None:
+        """Place a body that has a free joint: position (3) and quaternion (4, w first) in qpos."""
+        m = self.world.model
+        adr = m.jnt_qposadr[m.body_jntadr[m.body(body).id]]
+        self.world.data.qpos[adr : adr + 3] = pos
+        self.world.data.qpos[adr + 3 : adr + 7] = quat
+
+    def reset_arm(self, rng: np.random.Generator, level: RandomnessLevel) -> None:
+        """The arm at home with the level's joint noise, the gripper open."""
+        noise = rng.uniform(-level.joint_noise, level.joint_noise, 7)
+        self.world.set_arm(
+            np.clip(franka.HOME_QPOS + noise, franka.JOINT_LOWER, franka.JOINT_UPPER), franka.FINGER_MAX
+        )
 
     def after_step(self) -> None:  # noqa: B027 - most tasks have nothing to update
         """Called after every control step (e.g. to engage threads)."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lerobot_korr.envs import franka, pieces
+from lerobot_korr.envs import pieces
 from lerobot_korr.envs.randomness import RandomnessLevel
 from lerobot_korr.envs.rotations import yaw_quat
 from lerobot_korr.envs.tasks.base import Task
@@ -62,18 +62,16 @@ class SquareTableTask(Task):
         centre = nominal + rng.uniform(-level.placement_pos, level.placement_pos, 2)
         # Never start inside the fixture: a turned tabletop needs more room.
         centre = np.minimum(centre, corner - extent - WALL_CLEARANCE)
-        self._set_free(self.tabletop_qpos, [centre[0], centre[1], pieces.PLATE_HALF], yaw_quat(yaw))
+        self.set_free_pose("tabletop", [centre[0], centre[1], pieces.PLATE_HALF], yaw_quat(yaw))
 
         placed: list[np.ndarray] = []
         for i, slot in enumerate(LEG_SLOTS):
             xy = self._place_leg(rng, level, slot, centre, yaw, extent, placed)
             placed.append(xy)
             leg_yaw = rng.uniform(-np.pi, np.pi)
-            self._set_free(self.leg_qpos[i], [xy[0], xy[1], pieces.LEG_HALF_LENGTH], yaw_quat(leg_yaw))
+            self.set_free_pose(f"leg{i}", [xy[0], xy[1], pieces.LEG_HALF_LENGTH], yaw_quat(leg_yaw))
 
-        noise = rng.uniform(-level.joint_noise, level.joint_noise, 7)
-        q = np.clip(franka.HOME_QPOS + noise, franka.JOINT_LOWER, franka.JOINT_UPPER)
-        self.world.set_arm(q, franka.FINGER_MAX)
+        self.reset_arm(rng, level)
 
     def _place_leg(self, rng, level, slot, centre, yaw, extent, placed) -> np.ndarray:
         for attempt in range(1000):
@@ -85,11 +83,6 @@ class SquareTableTask(Task):
             if clear_of_top and clear_of_legs:
                 return xy
         raise RuntimeError("could not place the legs without overlap; the layout constants are inconsistent")
-
-    def _set_free(self, adr: int, pos, quat) -> None:
-        data = self.world.data
-        data.qpos[adr : adr + 3] = pos
-        data.qpos[adr + 3 : adr + 7] = quat
 
 
 class OneLegTask(SquareTableTask):
