@@ -11,9 +11,11 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
+from lerobot_korr.envs import lamp_pieces as lamp
 from lerobot_korr.envs import pieces
 from lerobot_korr.envs.furniture_env import FurnitureEnv
 from lerobot_korr.envs.rotations import GRIPPER_DOWN, quat_yaw, rot6d_from_matrix, yaw_matrix
+from lerobot_korr.envs.tasks.lamp import LampTask
 from lerobot_korr.envs.tasks.one_leg import OneLegTask, ReachTask
 
 OPEN = -1.0
@@ -23,6 +25,14 @@ GRASP_BELOW_TOP = 0.022  # TCP this far below a leg's top end: pads hold the top
 CARRY_HEIGHT = 0.17
 TWIST = 1.8  # rad per regrasp
 TWIST_START = 0.9
+# The lamp: the TCP this far below the bulb's top (pads on its cylinder, clear of the base when screwed
+# down) and the knob's top (pad bottoms clear of the hood's cap); carry heights that clear the parts.
+LAMP_BULB_GRASP_BELOW_TOP = 0.032
+LAMP_KNOB_GRASP_BELOW_TOP = 0.015
+LAMP_BULB_CARRY = 0.22
+LAMP_HOOD_CARRY = 0.26
+# The hood comes down over the bulb: align its rim above the bulb's top first.
+LAMP_HOOD_STAGES = ((0.09, 0.004, 60), (0.012, 0.003, 60))
 
 
 def grip_for_width(width: float) -> float:
@@ -87,12 +97,33 @@ class Expert:
         for _ in range(steps):
             yield self.action(self._target, self._yaw, self._grip if grip is None else grip)
 
-    def seat(
-        self, end: Callable[[], np.ndarray], seat: Callable[[], np.ndarray], engaged: Callable[[], bool]
+    def pick(
+        self,
+        grasp: Callable[[], np.ndarray],
+        carry: float = CARRY_HEIGHT,
+        open_width: float = 0.055,
+        yaw: float = TWIST_START,
     ) -> Iterator[np.ndarray]:
-        """With a part in hand, bring its mating end (`end()`, world) over a thread's seat (`seat()`), then
-        descend until the thread engages, correcting with the measured part pose all the way."""
-        for height, tol, budget in ((0.05, 0.004, 60), (0.012, 0.002, 40)):
+        """Grasp a part from above at `grasp()` (world; the gripper's yaw `yaw`) and lift it to `carry`."""
+        above = grasp()
+        yield from self.move([above[0], above[1], carry], yaw=yaw, grip=grip_for_width(open_width), tol=0.01)
+        yield from self.move(grasp(), tol=0.003)
+        yield from self.hold(6, grip=CLOSED)
+        lifted = self._target.copy()
+        lifted[2] = carry
+        yield from self.move(lifted, tol=0.01)
+
+    def seat(
+        self,
+        end: Callable[[], np.ndarray],
+        seat: Callable[[], np.ndarray],
+        engaged: Callable[[], bool],
+        heights: tuple[tuple[float, float, int], ...] = ((0.05, 0.004, 60), (0.012, 0.002, 40)),
+    ) -> Iterator[np.ndarray]:
+        """With a part in hand, bring its mating end (`end()`, world) over a seat (`seat()`) at each of
+        `heights` in turn (height above the seat, lateral tolerance, step budget), then descend until
+        `engaged()`, correcting with the measured part pose all the way."""
+        for height, tol, budget in heights:
             for _ in range(budget):
                 tcp, _ = self.world.tcp_pose()
                 offset = tcp - end()
@@ -173,7 +204,7 @@ class OneLegExpert(Expert):
         yield from self.place_tabletop()
         socket = self.choose_socket()
         leg = self.choose_leg(socket)
-        yield from self.pick(leg)
+        yield from self.pick_leg(leg)
         yield from self.insert(leg, socket)
         yield from self.screw(leg, socket)
         yield from self.move(self._target + [0, 0, 0.08], grip=OPEN)
@@ -234,17 +265,11 @@ class OneLegExpert(Expert):
         dists = [np.linalg.norm(self.leg_top(i)[:2] - target) for i in range(pieces.N_LEGS)]
         return int(np.argmin(dists))
 
-    def pick(self, leg: int) -> Iterator[np.ndarray]:
-        top = self.leg_top(leg)
-        yield from self.move(
-            [top[0], top[1], CARRY_HEIGHT], yaw=TWIST_START, grip=grip_for_width(0.055), tol=0.01
-        )
-        top = self.leg_top(leg)
-        yield from self.move([top[0], top[1], top[2] - GRASP_BELOW_TOP], tol=0.003)
-        yield from self.hold(6, grip=CLOSED)
-        lifted = self._target.copy()
-        lifted[2] = CARRY_HEIGHT
-        yield from self.move(lifted, tol=0.01)
+    def leg_grasp(self, leg: int) -> np.ndarray:
+        return self.leg_top(leg) - [0.0, 0.0, GRASP_BELOW_TOP]
+
+    def pick_leg(self, leg: int) -> Iterator[np.ndarray]:
+        yield from self.pick(lambda: self.leg_grasp(leg))
 
     def insert(self, leg: int, socket: int) -> Iterator[np.ndarray]:
         yield from self.seat(
@@ -254,11 +279,70 @@ class OneLegExpert(Expert):
         )
 
     def screw(self, leg: int, socket: int) -> Iterator[np.ndarray]:
-        def grasp() -> np.ndarray:
-            top = self.leg_top(leg)
-            return np.array([top[0], top[1], top[2] - GRASP_BELOW_TOP])
+        yield from self.twist_in(
+            lambda: self.leg_grasp(leg), lambda: self.task.threads.screw_fraction(self.world.data, socket)
+        )
 
-        yield from self.twist_in(grasp, lambda: self.task.threads.screw_fraction(self.world.data, socket))
+
+class LampExpert(Expert):
+    """Pick the standing bulb, seat it in the base's socket and screw it down (twist-release-regrasp),
+    then pick the hood by its knob and lower it over the bulb until it rests on the base."""
+
+    def __init__(self, env: FurnitureEnv, **kwargs):
+        super().__init__(env, **kwargs)
+        if not isinstance(env.furniture_task, LampTask):
+            raise ValueError(f"LampExpert needs the lamp task, got {env.furniture_task.name}")
+        self.task: LampTask = env.furniture_task
+
+    # --- true state -------------------------------------------------------------------------
+    def _on_body(self, body: int, local) -> np.ndarray:
+        d = self.world.data
+        return d.xpos[body] + d.xmat[body].reshape(3, 3) @ np.asarray(local, dtype=float)
+
+    def bulb_top(self) -> np.ndarray:
+        return self._on_body(self.task.bulb_id, [0.0, 0.0, lamp.BULB_END])
+
+    def bulb_bottom(self) -> np.ndarray:
+        return self._on_body(self.task.bulb_id, [0.0, 0.0, -lamp.BULB_END])
+
+    def socket_seat(self) -> np.ndarray:
+        return self._on_body(self.task.base_id, lamp.BULB_SITE.pos)
+
+    def base_top(self) -> np.ndarray:
+        return self._on_body(self.task.base_id, [0.0, 0.0, lamp.BASE_HALF_HEIGHT])
+
+    def knob_top(self) -> np.ndarray:
+        return self._on_body(self.task.hood_id, [0.0, 0.0, lamp.HOOD_TOP])
+
+    def hood_rim(self) -> np.ndarray:
+        return self.world.data.xpos[self.task.hood_id].copy()
+
+    def bulb_grasp(self) -> np.ndarray:
+        return self.bulb_top() - [0.0, 0.0, LAMP_BULB_GRASP_BELOW_TOP]
+
+    # --- the script ---------------------------------------------------------------------------
+    def script(self) -> Iterator[np.ndarray]:
+        threads = self.task.threads
+        yield from self.pick(self.bulb_grasp, carry=LAMP_BULB_CARRY, open_width=0.055)
+        yield from self.seat(self.bulb_bottom, self.socket_seat, lambda: threads.engaged[0] == 0)
+        cycles = int(np.ceil(lamp.BULB_SITE.spin / TWIST)) + 3
+        yield from self.twist_in(
+            self.bulb_grasp, lambda: threads.screw_fraction(self.world.data, 0), cycles=cycles
+        )
+        yield from self.hold(3, grip=OPEN)
+        yield from self.move(self._target + [0, 0, 0.06], tol=0.01)
+
+        yield from self.pick(
+            lambda: self.knob_top() - [0.0, 0.0, LAMP_KNOB_GRASP_BELOW_TOP],
+            carry=LAMP_HOOD_CARRY,
+            open_width=0.05,
+            yaw=self._yaw,
+        )
+        yield from self.seat(self.hood_rim, self.base_top, self.task.hood_seated, heights=LAMP_HOOD_STAGES)
+        yield from self.hold(4, grip=OPEN)
+        yield from self.move(self._target + [0, 0, 0.08], tol=0.01)
+        while True:
+            yield from self.hold(1)
 
 
 class ReachExpert(Expert):
@@ -279,7 +363,7 @@ def _wrap_quarter(angle: float) -> float:
     return (angle + np.pi / 4) % (np.pi / 2) - np.pi / 4
 
 
-EXPERTS = {"one_leg": OneLegExpert, "reach": ReachExpert}
+EXPERTS = {"one_leg": OneLegExpert, "reach": ReachExpert, "lamp": LampExpert}
 
 
 def make_expert(env: FurnitureEnv) -> Expert:

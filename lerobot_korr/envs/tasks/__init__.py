@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from lerobot_korr.envs.tasks.base import Task
+from lerobot_korr.envs.tasks.lamp import LampTask
 from lerobot_korr.envs.tasks.one_leg import OneLegTask, ReachTask
 
-TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (OneLegTask, ReachTask)}
+TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (OneLegTask, ReachTask, LampTask)}
 
 
 def make_task(name: str) -> Task:
@@ -14,4 +15,4 @@ def make_task(name: str) -> Task:
     return TASKS[name]()
 
 
-__all__ = ["TASKS", "Task", "make_task", "OneLegTask", "ReachTask"]
+__all__ = ["TASKS", "Task", "make_task", "OneLegTask", "ReachTask", "LampTask"]
