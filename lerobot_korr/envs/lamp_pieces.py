@@ -29,7 +29,8 @@ from lerobot_korr.envs.world import PieceXML
 
 BASE_HALF = 0.042  # an 8.4 cm square
 BASE_HALF_HEIGHT = 0.02
-BASE_MASS = 0.6
+BASE_MASS = 1.5  # heavy, as lamp bases are: with BASE_FRICTION it holds still while the bulb is turned
+BASE_FRICTION = 1.0  # its underside on the table (rubber feet)
 SOCKET_RADIUS = 0.0195  # inscribed radius of the octagonal hole: 2 mm clearance around the bulb
 SOCKET_WALL = 0.005
 SOCKET_FLOOR_TOP = -0.006  # the bulb's bottom rests here, in the base frame, until its thread engages
@@ -41,9 +42,10 @@ BULB_MASS = 0.08
 BULB_THREAD_PITCH = 0.005  # m of descent per full turn
 BULB_THREAD_TRAVEL = 0.010  # two full turns to screw the bulb down
 BULB_THREAD_SPIN = 2 * np.pi * BULB_THREAD_TRAVEL / BULB_THREAD_PITCH
-# Lower than the legs' thread friction: a twist must turn the bulb in its socket before the loose base
-# turns on the table (the base's friction torque, 0.6 kg on an 8.4 cm square, is about 0.15 N*m).
-BULB_THREAD_FRICTION = 0.05
+# Thread friction, as the legs': the arm pressing down as hard as it can (about 250 N, through the pitch's
+# lever 0.2 N*m) cannot back-drive it, and a gripped twist turns it well before the base, whose grip on the
+# table resists about 0.5 N*m (1.5 kg at friction 1 on the corners of an 8.4 cm square), turns with it.
+BULB_THREAD_FRICTION = 0.1
 
 HOOD_INNER = 0.030  # inscribed radius of the shade's octagon: 1.25 cm around the bulb
 HOOD_WALL = 0.004
@@ -107,6 +109,7 @@ def _base() -> str:
                          {BASE_MASS * (4 * BASE_HALF**2 + 4 * BASE_HALF_HEIGHT**2) / 12:.3e}
                          {BASE_MASS * 8 * BASE_HALF**2 / 12:.3e}"/>
   <geom name="lamp_base_support" class="support" type="box" size="{BASE_HALF} {BASE_HALF} 0.002"
+        friction="{BASE_FRICTION} 0.005 0.0001"
         pos="0 0 {-BASE_HALF_HEIGHT + 0.002}"/>
   {_holed_block()}
   <geom name="{SOCKET_FLOOR}" class="floor" type="box"
