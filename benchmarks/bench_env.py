@@ -29,11 +29,12 @@ import numpy as np
 from lerobot_korr.envs import GYM_ID, FurnitureEnvConfig, make_vector_env
 from lerobot_korr.envs.experts import make_expert
 from lerobot_korr.envs.furniture_env import N_SUBSTEPS, FurnitureEnv
+from lerobot_korr.envs.tasks import TASKS
 from lerobot_korr.envs.vector import BatchedVectorEnv, FurnitureEnvFactory
 
 
-def record(steps: int) -> tuple[np.ndarray, np.ndarray]:
-    env = FurnitureEnv()
+def record(steps: int, task: str = "one_leg") -> tuple[np.ndarray, np.ndarray]:
+    env = FurnitureEnv(task=task)
     env.reset(seed=0)
     expert = make_expert(env)
     expert.reset()
@@ -48,8 +49,8 @@ def record(steps: int) -> tuple[np.ndarray, np.ndarray]:
 class Bare:
     """Physics only: the recorded joint targets fed to `mj_step`, plus the thread's bookkeeping."""
 
-    def __init__(self, ctrls: np.ndarray):
-        self.env, self.ctrls = FurnitureEnv(), ctrls
+    def __init__(self, ctrls: np.ndarray, task: str = "one_leg"):
+        self.env, self.ctrls = FurnitureEnv(task=task), ctrls
 
     def reset(self) -> None:
         self.env.reset(seed=0)
@@ -68,8 +69,8 @@ class Bare:
 
 
 class Single:
-    def __init__(self, actions: np.ndarray):
-        self.env, self.actions = FurnitureEnv(), actions
+    def __init__(self, actions: np.ndarray, task: str = "one_leg"):
+        self.env, self.actions = FurnitureEnv(task=task), actions
 
     def reset(self) -> None:
         self.env.reset(seed=0)
@@ -170,6 +171,7 @@ def main() -> None:
     parser.add_argument("--chunk", type=int, default=10, help="control steps per variant per round")
     parser.add_argument("--rounds", type=int, default=60)
     parser.add_argument("--envs-per-worker", type=int, default=4)
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     args = parser.parse_args()
     if not 1 <= args.chunk <= args.steps:
         parser.error("--chunk must be between 1 and --steps")
@@ -241,6 +243,18 @@ def main() -> None:
     spread = np.percentile(np.array(rates["batched"]) / np.array(rates["single"]), [25, 75])
     print(f"BatchedVectorEnv / single, middle half of the rounds: {spread[0]:.2f}-{spread[1]:.2f}x")
     print(f"BatchedVectorEnv reaches {ratio('batched', 'free_running'):.0%} of the ceiling")
+    for task in args.tasks:
+        task_actions, task_ctrls = record(args.steps, task)
+        pair = {"bare": Bare(task_ctrls, task), "single": Single(task_actions, task)}
+        for variant in pair.values():
+            variant.reset()
+            variant.run(0, 2)
+        rates = measure(pair, args.steps, args.chunk, args.rounds)
+        label = f"{task}: bare / FurnitureEnv.step"
+        print(
+            f"{label:<42}: {rate('bare'):7.1f} / {rate('single'):7.1f} steps/s  "
+            f"cost {ratio('bare', 'single'):.2f}x bare (target <= 1.5x)"
+        )
 
 
 if __name__ == "__main__":

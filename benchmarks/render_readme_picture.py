@@ -1,6 +1,7 @@
-"""Render the README's picture of the world: the expert mid-task on one_leg, from two cameras.
+"""Render a README picture: the expert mid-task, from two cameras, at three moments.
 
-python benchmarks/render_readme_picture.py docs/world.png
+python benchmarks/render_readme_picture.py docs/world.png           # one_leg
+python benchmarks/render_readme_picture.py docs/lamp.png lamp
 """
 
 import sys
@@ -12,17 +13,21 @@ from PIL import Image
 from lerobot_korr.envs.experts import make_expert
 from lerobot_korr.envs.furniture_env import FurnitureEnv
 
+# Control steps to show, per task: one_leg squaring the tabletop, inserting, screwing; lamp carrying the
+# bulb, screwing it, lowering the hood.
+MOMENTS = {"one_leg": (8, 60, 130), "lamp": (40, 150, 395)}
 
-def main(out: str) -> None:
-    env = FurnitureEnv(randomness="med", render_quality="pretty")
+
+def main(out: str, task: str = "one_leg") -> None:
+    env = FurnitureEnv(task=task, randomness="med", render_quality="pretty")
     env.reset(seed=3)
     expert = make_expert(env)
     expert.reset()
     renderer = mujoco.Renderer(env.world.model, 360, 480)
     frames = []
-    for step in range(400):
+    for step in range(max(MOMENTS[task]) + 1):
         env.step(expert.act())
-        if step in (8, 60, 130):
+        if step in MOMENTS[task]:
             views = []
             for camera in ("overview", "front"):
                 renderer.update_scene(env.world.data, camera=camera)
@@ -33,4 +38,4 @@ def main(out: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "docs/world.png")
+    main(sys.argv[1] if len(sys.argv) > 1 else "docs/world.png", *sys.argv[2:3])
