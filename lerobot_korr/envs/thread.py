@@ -25,8 +25,14 @@ THREAD_TRAVEL = 0.005  # one full turn to screw a part down
 # Thread friction: high enough that pressing down (through the pitch's lever) cannot back-drive the nut
 # below ~250 N, low enough that a gripped twist turns it easily.
 THREAD_FRICTION = 0.2
-# Both equalities stiff: at MuJoCo's default softness a part's weight pulls the slide down freely.
-EQUALITY_SOFTNESS = 'solref="0.004 1" solimp="0.99 0.999 0.001"'
+# Both equalities (and the spin's friction) as stiff as MuJoCo allows at this timestep: at the default
+# softness a part's weight pulls the slide down freely, and at impedance 0.99 a 50 N push without a
+# turn still stretched the coupling and the weld by 1.1 mm (a fifth of the travel); at 0.9999 (MuJoCo's
+# maximum) by 0.08 mm.
+EQUALITY_SOFTNESS = 'solref="0.004 1" solimp="0.9999 0.9999 0.001"'
+FRICTION_SOFTNESS = 'solreffriction="0.004 1" solimpfriction="0.9999 0.9999 0.001"'
+# The ends of the thread as stiff: at the default softness a 0.5 N*m twist turned it 0.35 rad past its stop.
+LIMIT_SOFTNESS = 'solreflimit="0.004 1" solimplimit="0.9999 0.9999 0.001"'
 
 
 @dataclass(frozen=True)
@@ -75,9 +81,10 @@ class ThreadSite:
 <body name="{self.name}" pos="{x:.5f} {y:.5f} {z:.5f}"{frame}>
   <inertial pos="0 0 0" mass="0.02" diaginertia="1e-5 1e-5 1e-5"/>
   <joint name="{self.slide_joint}" type="slide" axis="0 0 1" range="{-self.travel:.5f} 0" armature="0.05"
-         damping="0.5"/>
+         damping="0.5" {LIMIT_SOFTNESS}/>
   <joint name="{self.spin_joint}" type="hinge" axis="0 0 1" range="{-self.spin:.5f} 0" armature="0.001"
-         frictionloss="{self.friction}" damping="0.002"/>
+         frictionloss="{self.friction}" damping="0.002"
+         {FRICTION_SOFTNESS} {LIMIT_SOFTNESS}/>
 </body>"""
 
 
