@@ -15,7 +15,7 @@ from lerobot_korr.envs.furniture_env import FurnitureEnv
 
 # Control steps to show, per task: one_leg squaring the tabletop, inserting, screwing; lamp carrying the
 # bulb, screwing it, lowering the hood.
-MOMENTS = {"one_leg": (8, 60, 130), "lamp": (40, 150, 395)}
+MOMENTS = {"one_leg": (8, 60, 130), "lamp": (40, 150, 416)}
 
 
 def main(out: str, task: str = "one_leg") -> None:
