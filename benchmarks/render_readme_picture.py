@@ -2,6 +2,7 @@
 
 python benchmarks/render_readme_picture.py docs/world.png                    # one_leg
 python benchmarks/render_readme_picture.py docs/round_table.png --task round_table
+python benchmarks/render_readme_picture.py docs/lamp.png --task lamp
 """
 
 import argparse
@@ -14,7 +15,7 @@ from lerobot_korr.envs.experts import make_expert
 from lerobot_korr.envs.furniture_env import FurnitureEnv
 
 # Control steps at which to take each task's three frames (seed 3, randomness med).
-MOMENTS = {"one_leg": (8, 60, 130), "round_table": (40, 190, 400)}
+MOMENTS = {"one_leg": (8, 60, 130), "round_table": (40, 190, 400), "lamp": (40, 150, 416)}
 
 
 def main() -> None:

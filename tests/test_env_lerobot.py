@@ -80,7 +80,7 @@ def test_collect_refuses_an_unknown_render_quality_before_writing(tmp_path):
     assert not (tmp_path / "ds").exists()
 
 
-@pytest.mark.parametrize(("task", "env_dim"), [("one_leg", 42), ("round_table", 28)])
+@pytest.mark.parametrize(("task", "env_dim"), [("one_leg", 42), ("round_table", 28), ("lamp", 28)])
 def test_lerobot_make_env_builds_a_working_vector_env(task, env_dim):
     cfg = make_env_config("furniture", task=task, randomness="low", episode_length=5)
     assert cfg.features["environment_state"].shape == (env_dim,)
@@ -258,7 +258,7 @@ def test_plugin_discovery_registers_the_env_type_in_a_fresh_process():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("task", "env_dim"), [("one_leg", 42), ("round_table", 28)])
+@pytest.mark.parametrize(("task", "env_dim"), [("one_leg", 42), ("round_table", 28), ("lamp", 28)])
 def test_stock_lerobot_eval_runs_a_diffusion_policy_on_async_furniture_envs(tmp_path, task, env_dim):
     from policy_fixtures import make_diffusion_base
 

@@ -11,10 +11,12 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
+from lerobot_korr.envs import lamp_pieces as lamp
 from lerobot_korr.envs import pieces
 from lerobot_korr.envs import round_table_pieces as rt
 from lerobot_korr.envs.furniture_env import FurnitureEnv
 from lerobot_korr.envs.rotations import GRIPPER_DOWN, quat_yaw, rot6d_from_matrix, yaw_matrix
+from lerobot_korr.envs.tasks.lamp import LampTask
 from lerobot_korr.envs.tasks.one_leg import OneLegTask, ReachTask
 from lerobot_korr.envs.tasks.round_table import RoundTableTask
 
@@ -26,6 +28,14 @@ GRASP_BELOW_TOP = 0.022  # TCP this far below a leg's top end: pads hold the top
 CARRY_HEIGHT = 0.17
 TWIST = 1.8  # rad per regrasp
 TWIST_START = 0.9
+# The lamp: the TCP this far below the bulb's top (pads on its cylinder, clear of the base when screwed
+# down) and the knob's top (pad bottoms clear of the hood's cap); carry heights that clear the parts.
+LAMP_BULB_GRASP_BELOW_TOP = 0.032
+LAMP_KNOB_GRASP_BELOW_TOP = 0.015
+LAMP_BULB_CARRY = 0.22
+LAMP_HOOD_CARRY = 0.26
+# The hood comes down over the bulb: align its rim above the bulb's top first.
+LAMP_HOOD_STAGES = ((0.09, 0.004, 60), (0.012, 0.003, 60))
 
 
 def grip_for_width(width: float) -> float:
@@ -90,18 +100,34 @@ class Expert:
         for _ in range(steps):
             yield self.action(self._target, self._yaw, self._grip if grip is None else grip)
 
+    def pick(
+        self,
+        grasp: Callable[[], np.ndarray],
+        width: float = 0.055,
+        carry: float = CARRY_HEIGHT,
+        yaw: float = TWIST_START,
+    ) -> Iterator[np.ndarray]:
+        """Open to `width` over a part's grasp point (`grasp()`, world; the gripper's yaw `yaw`), descend,
+        grip and lift to `carry`."""
+        above = grasp()
+        yield from self.move([above[0], above[1], carry], yaw=yaw, grip=grip_for_width(width), tol=0.01)
+        yield from self.move(grasp(), tol=0.003)
+        yield from self.hold(6, grip=CLOSED)
+        lifted = self._target.copy()
+        lifted[2] = carry
+        yield from self.move(lifted, tol=0.01)
+
     def seat(
         self,
         end: Callable[[], np.ndarray],
         seat: Callable[[], np.ndarray],
         engaged: Callable[[], bool],
-        heights: tuple[float, float] = (0.05, 0.012),
+        heights: tuple[tuple[float, float, int], ...] = ((0.05, 0.004, 60), (0.012, 0.002, 40)),
     ) -> Iterator[np.ndarray]:
-        """With a part in hand, bring its mating end (`end()`, world) over a thread's seat (`seat()`), first
-        `heights[0]` above it, then `heights[1]` above it and centred within 2 mm, then descend until the
-        thread engages, correcting with the measured part pose all the way. A mating end deep inside its
-        part (a base's hole) needs the second height above the part's lowest point."""
-        for height, tol, budget in ((heights[0], 0.004, 60), (heights[1], 0.002, 40)):
+        """With a part in hand, bring its mating end (`end()`, world) over a seat (`seat()`) at each of
+        `heights` in turn (height above the seat, lateral tolerance, step budget), then descend until
+        `engaged()`, correcting with the measured part pose all the way."""
+        for height, tol, budget in heights:
             for _ in range(budget):
                 tcp, _ = self.world.tcp_pose()
                 offset = tcp - end()
@@ -231,18 +257,6 @@ class FixtureExpert(Expert):
         lift[2] = 0.10
         yield from self.move(lift, tol=0.01)
 
-    def pick(
-        self, grasp: Callable[[], np.ndarray], width: float = 0.055, carry: float = CARRY_HEIGHT
-    ) -> Iterator[np.ndarray]:
-        """Open to `width` over a part's grasp point (`grasp()`, world), descend, grip and lift to `carry`."""
-        top = grasp()
-        yield from self.move([top[0], top[1], carry], yaw=TWIST_START, grip=grip_for_width(width), tol=0.01)
-        yield from self.move(grasp(), tol=0.003)
-        yield from self.hold(6, grip=CLOSED)
-        lifted = self._target.copy()
-        lifted[2] = carry
-        yield from self.move(lifted, tol=0.01)
-
     def release(self, rise: float = 0.08) -> Iterator[np.ndarray]:
         yield from self.move(self._target + [0, 0, rise], grip=OPEN)
 
@@ -343,10 +357,71 @@ class RoundTableExpert(FixtureExpert):
             lambda: self.end_world(task.BASE),
             lambda: self.seat_world(1),
             lambda: threads.engaged[task.BASE] == 1,
-            heights=(clear + 0.03, clear),
+            heights=((clear + 0.03, 0.004, 60), (clear, 0.002, 40)),
         )
         yield from self.twist_in(self.base_grasp, lambda: self.fraction(1), open_width=0.065)
         yield from self.release()
+        while True:
+            yield from self.hold(1)
+
+
+class LampExpert(Expert):
+    """Pick the standing bulb, seat it in the base's socket and screw it down (twist-release-regrasp),
+    then pick the hood by its knob and lower it over the bulb until it rests on the base."""
+
+    def __init__(self, env: FurnitureEnv, **kwargs):
+        super().__init__(env, **kwargs)
+        if not isinstance(env.furniture_task, LampTask):
+            raise ValueError(f"LampExpert needs the lamp task, got {env.furniture_task.name}")
+        self.task: LampTask = env.furniture_task
+
+    # --- true state -------------------------------------------------------------------------
+    def _on_body(self, body: int, local) -> np.ndarray:
+        d = self.world.data
+        return d.xpos[body] + d.xmat[body].reshape(3, 3) @ np.asarray(local, dtype=float)
+
+    def bulb_top(self) -> np.ndarray:
+        return self._on_body(self.task.bulb_id, [0.0, 0.0, lamp.BULB_END])
+
+    def bulb_bottom(self) -> np.ndarray:
+        return self._on_body(self.task.bulb_id, [0.0, 0.0, -lamp.BULB_END])
+
+    def socket_seat(self) -> np.ndarray:
+        return self._on_body(self.task.base_id, lamp.BULB_SITE.pos)
+
+    def base_top(self) -> np.ndarray:
+        return self._on_body(self.task.base_id, [0.0, 0.0, lamp.BASE_HALF_HEIGHT])
+
+    def knob_top(self) -> np.ndarray:
+        return self._on_body(self.task.hood_id, [0.0, 0.0, lamp.HOOD_TOP])
+
+    def hood_rim(self) -> np.ndarray:
+        return self.world.data.xpos[self.task.hood_id].copy()
+
+    def bulb_grasp(self) -> np.ndarray:
+        return self.bulb_top() - [0.0, 0.0, LAMP_BULB_GRASP_BELOW_TOP]
+
+    # --- the script ---------------------------------------------------------------------------
+    def script(self) -> Iterator[np.ndarray]:
+        threads = self.task.threads
+        yield from self.pick(self.bulb_grasp, carry=LAMP_BULB_CARRY, width=0.055)
+        yield from self.seat(self.bulb_bottom, self.socket_seat, lambda: threads.engaged[0] == 0)
+        cycles = int(np.ceil(lamp.BULB_SITE.spin / TWIST)) + 3
+        yield from self.twist_in(
+            self.bulb_grasp, lambda: threads.screw_fraction(self.world.data, 0), cycles=cycles
+        )
+        yield from self.hold(3, grip=OPEN)
+        yield from self.move(self._target + [0, 0, 0.06], tol=0.01)
+
+        yield from self.pick(
+            lambda: self.knob_top() - [0.0, 0.0, LAMP_KNOB_GRASP_BELOW_TOP],
+            carry=LAMP_HOOD_CARRY,
+            width=0.05,
+            yaw=self._yaw,
+        )
+        yield from self.seat(self.hood_rim, self.base_top, self.task.hood_seated, heights=LAMP_HOOD_STAGES)
+        yield from self.hold(4, grip=OPEN)
+        yield from self.move(self._target + [0, 0, 0.08], tol=0.01)
         while True:
             yield from self.hold(1)
 
@@ -369,7 +444,12 @@ def _wrap_quarter(angle: float) -> float:
     return (angle + np.pi / 4) % (np.pi / 2) - np.pi / 4
 
 
-EXPERTS = {"one_leg": OneLegExpert, "round_table": RoundTableExpert, "reach": ReachExpert}
+EXPERTS = {
+    "one_leg": OneLegExpert,
+    "round_table": RoundTableExpert,
+    "lamp": LampExpert,
+    "reach": ReachExpert,
+}
 
 
 def make_expert(env: FurnitureEnv) -> Expert:

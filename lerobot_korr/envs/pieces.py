@@ -53,9 +53,10 @@ def octagon_ring(
     inner: float,
     wall: float,
     prefix: str,
-    geom_class: str = "shell",
+    attrs: str = 'class="shell"',
 ) -> str:
-    """Eight boxes whose inner faces are tangent to a circle of radius `inner`."""
+    """Eight boxes whose inner faces are tangent to a circle of radius `inner`; `attrs` are the geoms'
+    class and any other attributes."""
     half_side = inner * np.tan(np.pi / 8) + wall * np.tan(np.pi / 8)
     r = inner + wall / 2
     zc, hz = (z0 + z1) / 2, (z1 - z0) / 2
@@ -63,7 +64,7 @@ def octagon_ring(
     for k in range(8):
         a = k * np.pi / 4
         geoms.append(
-            f'<geom name="{prefix}_{k}" class="{geom_class}" type="box" '
+            f'<geom name="{prefix}_{k}" {attrs} type="box" '
             f'size="{wall / 2:.5f} {half_side:.5f} {hz:.5f}" '
             f'pos="{cx + r * np.cos(a):.5f} {cy + r * np.sin(a):.5f} {zc:.5f}" euler="0 0 {a:.5f}"/>'
         )

@@ -72,10 +72,10 @@ def _leg_xml() -> str:
 
 def _base() -> str:
     disc = octagon_ring(
-        0.0, 0.0, -BASE_HALF, BASE_HALF, HOLE_RADIUS, BASE_RADIUS - HOLE_RADIUS, "base_disc", "part"
+        0.0, 0.0, -BASE_HALF, BASE_HALF, HOLE_RADIUS, BASE_RADIUS - HOLE_RADIUS, "base_disc", 'class="part"'
     )
     hub_top = BASE_HALF + BASE_HUB_HEIGHT
-    hub = octagon_ring(0.0, 0.0, BASE_HALF, hub_top, HOLE_RADIUS, BASE_HUB_WALL, "base_hub", "part")
+    hub = octagon_ring(0.0, 0.0, BASE_HALF, hub_top, HOLE_RADIUS, BASE_HUB_WALL, "base_hub", 'class="part"')
     return f"""
 <body name="base" pos="0.45 -0.3 {BASE_HALF}">
   <freejoint name="base_free"/>
