@@ -146,7 +146,7 @@ def test_reach_expert_and_truncation_at_the_cap():
 
 
 def test_unknown_task_and_level_list_valid_ones():
-    with pytest.raises(ValueError, match="valid tasks: one_leg, round_table, reach"):
+    with pytest.raises(ValueError, match="valid tasks: one_leg, round_table, lamp, reach"):
         FurnitureEnv(task="chair")
     with pytest.raises(ValueError, match="valid levels: low, med, high"):
         FurnitureEnv(randomness="extreme")

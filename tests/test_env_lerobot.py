@@ -53,7 +53,7 @@ def test_ready_env_configs_parse(path):
 
 
 def test_config_refuses_unknown_names():
-    with pytest.raises(ValueError, match="valid tasks: one_leg, round_table, reach"):
+    with pytest.raises(ValueError, match="valid tasks: one_leg, round_table, lamp, reach"):
         FurnitureEnvConfig(task="chair")
     with pytest.raises(ValueError, match="valid levels"):
         FurnitureEnvConfig(randomness="extreme")
