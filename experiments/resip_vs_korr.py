@@ -233,15 +233,15 @@ def training_summary(exp: Experiment, variant: str) -> dict[str, Any]:
     }
 
 
-def plot_success(exp: Experiment, variants: list[str], path: Path) -> None:
+def plot_success(summaries: dict[str, dict[str, Any]], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    for variant in variants:
-        curve = training_summary(exp, variant)["eval_curve"]
+    for variant, summary in summaries.items():
+        curve = summary["eval_curve"]
         if curve:
             ax.plot([s for s, _ in curve], [100 * v for _, v in curve], "o-", ms=3, label=LABELS[variant])
     ax.set_xlabel("training env steps")
@@ -272,7 +272,7 @@ def export_policy(exp: Experiment, variant: str) -> Path | None:
     return target
 
 
-def _table(exp: Experiment, names: list[str], records: dict, summaries: dict) -> str:
+def _table(names: list[str], records: dict, summaries: dict) -> str:
     lines = [
         "# ResiP vs KORR on one_leg (trained at low, w/o disturbance)",
         "",
@@ -328,8 +328,8 @@ def report(exp: Experiment, variants: list[str]) -> None:
         if (p := record_path(exp, name, r, d)).exists()
     }
     summaries = {v: training_summary(exp, v) for v in variants}
-    (exp.results / "tables.md").write_text(_table(exp, names, records, summaries))
-    plot_success(exp, variants, exp.results / "success_vs_env_steps.png")
+    (exp.results / "tables.md").write_text(_table(names, records, summaries))
+    plot_success(summaries, exp.results / "success_vs_env_steps.png")
     summary = {
         "evaluations": [
             {"policy": name, **{k: v for k, v in rec.items() if not k.startswith("episode_")}}
