@@ -34,15 +34,22 @@ def dataset_root(tmp_path_factory) -> Path:
 
 def _cfg(root: Path, out: Path, **overrides):
     from lerobot.configs.default import DatasetConfig
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
-    from lerobot_korr.scripts.train_base import TrainBaseConfig, _default_policy
+    from lerobot_korr.scripts.train_base import TrainBaseConfig
 
-    policy = _default_policy()
-    policy.down_dims = (16, 32)
-    policy.diffusion_step_embed_dim = 16
-    policy.n_groups = 4
-    policy.kernel_size = 3
-    policy.num_inference_steps = 2
+    policy = DiffusionConfig(
+        device="cpu",
+        horizon=16,
+        n_action_steps=8,
+        down_dims=(16, 32),
+        diffusion_step_embed_dim=16,
+        n_groups=4,
+        kernel_size=3,
+        noise_scheduler_type="DDIM",
+        num_inference_steps=2,
+        push_to_hub=False,
+    )
     fields = {"steps": 6, "batch_size": 8, "save_freq": 3, "log_freq": 2, "seed": 3}
     fields.update(overrides)
     return TrainBaseConfig(
@@ -194,6 +201,23 @@ def test_checkpoint_loads_as_a_diffusion_policy_and_korr_base(dataset_root: Path
     }
     action = korr.select_action(obs)
     assert action.shape == (2, 10) and torch.isfinite(action).all()
+
+
+def test_policy_flags_keep_lerobots_other_defaults() -> None:
+    """`--policy.*` flags change only the fields they name; the rest are LeRobot's diffusion defaults,
+    as with `lerobot-train --policy.type=diffusion` (what the README says the base was trained with)."""
+    import draccus
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    from lerobot_korr.scripts.train_base import TrainBaseConfig
+
+    args = ["--dataset.repo_id=local/x", "--policy.down_dims=[32,64,128]", "--policy.optimizer_lr=2e-4"]
+    parsed = draccus.parse(config_class=TrainBaseConfig, args=args).policy
+    stock = DiffusionConfig(down_dims=(32, 64, 128), optimizer_lr=2e-4)
+    assert draccus.encode(parsed) == draccus.encode(stock)
+    assert (parsed.horizon, parsed.n_action_steps, parsed.noise_scheduler_type) == (64, 32, "DDPM")
+    unflagged = draccus.parse(config_class=TrainBaseConfig, args=args[:1]).policy
+    assert draccus.encode(unflagged) == draccus.encode(DiffusionConfig())
 
 
 @pytest.mark.slow

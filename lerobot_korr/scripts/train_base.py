@@ -48,23 +48,6 @@ ONLINE_WEIGHTS = "online_model.safetensors"
 LOOP_STATE = "loop_state.json"
 
 
-def _default_policy() -> DiffusionConfig:
-    # The paper's DP settings where they fit a CPU: one observation frame is its obs horizon; DDIM
-    # sampling keeps inference cheap inside the PPO loop. `--policy.*` overrides any of them.
-    return DiffusionConfig(
-        device="cpu",
-        n_obs_steps=2,
-        horizon=16,
-        n_action_steps=8,
-        drop_n_last_frames=7,
-        down_dims=(64, 128, 256),
-        noise_scheduler_type="DDIM",
-        num_train_timesteps=100,
-        num_inference_steps=8,
-        push_to_hub=False,
-    )
-
-
 @dataclass
 class EMAConfig:
     # Save the exponential moving average of the weights as the policy (the online weights stay in
@@ -78,9 +61,12 @@ class EMAConfig:
 @dataclass
 class TrainBaseConfig:
     dataset: DatasetConfig
-    # LeRobot's diffusion config (`--policy.down_dims`, `--policy.horizon`, ...); its optimizer and
-    # scheduler presets are used, as lerobot-train does by default.
-    policy: DiffusionConfig = field(default_factory=_default_policy)
+    # LeRobot's diffusion config with LeRobot's defaults (horizon 64, 32 actions a chunk, DDPM with
+    # 100 steps, U-Net 512/1024/2048): `--policy.down_dims`, `--policy.horizon`, ... override them, as
+    # with `lerobot-train --policy.type=diffusion`. (draccus builds a nested config afresh from its
+    # class defaults once any `--policy.*` flag is given, so other defaults here would silently
+    # vanish.) Its optimizer and scheduler presets are used, as lerobot-train does by default.
+    policy: DiffusionConfig = field(default_factory=DiffusionConfig)
     output_dir: Path = Path("outputs/base/one_leg_low")
     steps: int = 60_000
     batch_size: int = 128

@@ -1,0 +1,132 @@
+"""How to sample the base: diffusion scheduler, inference steps and actions executed per chunk, measured.
+
+The base was trained with LeRobot's diffusion defaults (horizon 64, 32 actions per chunk, DDPM with
+100 denoising steps). Sampling is a choice made after training: DDIM with few steps runs the same
+epsilon-prediction network at a fraction of the cost, and executing fewer actions of each chunk closes
+the loop more often. This script scores each sampling variant of one or more checkpoints on the
+selection seeds (100,000+, never used by the base table's seeds 200,000+):
+
+    python experiments/base_inference.py run --checkpoint=runs/dp_one_leg_low/checkpoints/020000
+    python experiments/base_inference.py report
+
+A variant is the checkpoint's folder with only `config.json` changed (the weights are linked, not
+copied), so what is measured is exactly what `policies/dp_one_leg_low` would hold with that config.
+Each result is a `lerobot-korr-eval` record in results/base_dp_one_leg_low/selection/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+OUT = REPO / "results" / "base_dp_one_leg_low" / "selection"
+VARIANT_ROOT = REPO / "outputs" / "base_inference"
+SEED = 100_000
+# name -> (noise_scheduler_type, num_inference_steps, n_action_steps); None steps = all 100 (DDPM)
+VARIANTS: dict[str, tuple[str, int | None, int]] = {
+    "ddpm100_act32": ("DDPM", None, 32),
+    "ddim16_act32": ("DDIM", 16, 32),
+    "ddim16_act16": ("DDIM", 16, 16),
+    "ddim16_act8": ("DDIM", 16, 8),
+    "ddim8_act8": ("DDIM", 8, 8),
+}
+
+
+def variant_dir(checkpoint: Path, name: str) -> Path:
+    """`checkpoint` (a pretrained_model folder or its parent) with config.json set to variant `name`."""
+    source = checkpoint / "pretrained_model" if (checkpoint / "pretrained_model").is_dir() else checkpoint
+    if not (source / "config.json").is_file():
+        raise FileNotFoundError(f"{source} holds no config.json: not a LeRobot checkpoint")
+    scheduler, steps, n_action = VARIANTS[name]
+    target = VARIANT_ROOT / f"{checkpoint_label(checkpoint)}_{name}"
+    target.mkdir(parents=True, exist_ok=True)
+    for item in source.iterdir():
+        link = target / item.name
+        if item.name != "config.json" and not link.exists():
+            link.symlink_to(item.resolve())
+    config = json.loads((source / "config.json").read_text())
+    config.update(noise_scheduler_type=scheduler, num_inference_steps=steps, n_action_steps=n_action)
+    (target / "config.json").write_text(json.dumps(config, indent=4) + "\n")
+    return target
+
+
+def checkpoint_label(checkpoint: Path) -> str:
+    name = checkpoint.name if checkpoint.name != "pretrained_model" else checkpoint.parent.name
+    return f"step{int(name):06d}" if name.isdigit() else name
+
+
+def run(checkpoints: list[Path], variants: list[str], episodes: int, num_workers: int) -> None:
+    OUT.mkdir(parents=True, exist_ok=True)
+    for checkpoint in checkpoints:
+        for name in variants:
+            out = OUT / f"{checkpoint_label(checkpoint)}_{name}_low_wo_{SEED}.json"
+            if out.exists():
+                continue
+            policy = variant_dir(checkpoint, name)
+            command = [
+                str(BIN / "lerobot-korr-eval"),
+                f"--policy.path={policy.relative_to(REPO)}",
+                "--env.task=one_leg",
+                "--env.randomness=low",
+                "--env.disturbance=false",
+                f"--seed={SEED}",
+                f"--n_episodes={episodes}",
+                "--num_envs=8",
+                f"--num_workers={num_workers}",
+                "--torch_num_threads=1",
+                f"--output={out.relative_to(REPO)}",
+            ]
+            print("+", " ".join(command), flush=True)
+            if subprocess.run(command, cwd=REPO).returncode != 0:
+                sys.exit(1)
+
+
+def report() -> str:
+    rows = [
+        "| checkpoint | variant | success | 95 % CI | episodes | wall s | env steps/s |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for path in sorted(OUT.glob("step*_*_low_wo_*.json")):
+        r = json.loads(path.read_text())
+        label, _, rest = path.stem.partition("_")
+        variant = rest.rsplit("_low_wo_", 1)[0]
+        if variant not in VARIANTS:
+            continue
+        lo, hi = r["ci95"]
+        rows.append(
+            f"| {label} | {variant} | {r['successes']}/{r['episodes']} = {r['success']:.1%} "
+            f"| {lo:.1%}–{hi:.1%} | {r['episodes']} | {r['wall_s']:.0f} "
+            f"| {r['env_steps'] / r['wall_s']:.0f} |"
+        )
+    table = "\n".join(rows) + "\n"
+    (OUT / "inference.md").write_text(
+        "Base sampling variants on the selection seeds (one_leg low w/o, seeds 100000+), "
+        "`python experiments/base_inference.py report`; commands and revisions are in each JSON.\n\n" + table
+    )
+    return table
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="stage", required=True)
+    run_p = sub.add_parser("run", help="evaluate every missing (checkpoint, variant) pair")
+    run_p.add_argument("--checkpoint", type=Path, action="append", required=True)
+    run_p.add_argument("--variant", action="append", choices=sorted(VARIANTS))
+    run_p.add_argument("--episodes", type=int, default=32)
+    run_p.add_argument("--num_workers", type=int, default=1)
+    sub.add_parser("report", help="write results/base_dp_one_leg_low/selection/inference.md")
+    args = parser.parse_args()
+    if args.stage == "run":
+        run(args.checkpoint, args.variant or list(VARIANTS), args.episodes, args.num_workers)
+    print(report())
+
+
+if __name__ == "__main__":
+    main()
