@@ -8,6 +8,13 @@ selection seeds (100,000+, never used by the base table's seeds 200,000+):
 
     python experiments/base_inference.py run --checkpoint=runs/dp_one_leg_low/checkpoints/020000
     python experiments/base_inference.py report
+    python experiments/base_inference.py fidelity --checkpoint=runs/dp_one_leg_low/checkpoints/020000
+
+At a base's low success rates the episodes cannot tell samplers apart, so `fidelity` measures the
+sampler itself, offline: on fixed demonstration frames (their observation windows, from the
+dataset the base was trained on), each variant's executed chunk against the expert's recorded actions
+(mean squared error in the policy's normalized action space, same noise seed for every variant), and
+the time one batched chunk takes.
 
 A variant is the checkpoint's folder with only `config.json` changed (the weights are linked, not
 copied), so what is measured is exactly what `policies/dp_one_leg_low` would hold with that config.
@@ -30,10 +37,13 @@ SEED = 100_000
 # name -> (noise_scheduler_type, num_inference_steps, n_action_steps); None steps = all 100 (DDPM)
 VARIANTS: dict[str, tuple[str, int | None, int]] = {
     "ddpm100_act32": ("DDPM", None, 32),
+    "ddpm16_act32": ("DDPM", 16, 32),
     "ddim16_act32": ("DDIM", 16, 32),
     "ddim16_act16": ("DDIM", 16, 16),
     "ddim16_act8": ("DDIM", 16, 8),
     "ddim8_act8": ("DDIM", 8, 8),
+    "ddim8_act32": ("DDIM", 8, 32),
+    "ddim4_act32": ("DDIM", 4, 32),
 }
 
 
@@ -86,6 +96,71 @@ def run(checkpoints: list[Path], variants: list[str], episodes: int, num_workers
                 sys.exit(1)
 
 
+def fidelity(checkpoint: Path, dataset_root: Path, repo_id: str, frames: int, seed: int) -> dict:
+    """Each variant's executed-chunk error against the demos and its chunk time (see the docstring)."""
+    import time
+
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_korr.imitation.frames import InMemoryFrames
+
+    source = variant_dir(checkpoint, "ddpm100_act32")
+    config = PreTrainedConfig.from_pretrained(source)
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(source))
+
+    def normalize(columns: dict) -> dict:
+        out = preprocessor(dict(columns))
+        return {key: out[key].float().cpu() for key in columns}
+
+    delta = {key: config.observation_delta_indices for key in config.input_features}
+    delta["action"] = config.action_delta_indices
+    data = InMemoryFrames.from_dataset(
+        LeRobotDataset(repo_id, root=dataset_root), delta, normalize, config.drop_n_last_frames
+    )
+    chosen = torch.randperm(len(data), generator=torch.Generator().manual_seed(seed))[:frames]
+    batch = data.batch(data.sample_indices[chosen])
+    observations = {key: batch[key] for key in config.input_features}
+    rows = {}
+    for name in VARIANTS:
+        policy = DiffusionPolicy.from_pretrained(variant_dir(checkpoint, name)).eval()
+        n_action = policy.config.n_action_steps
+        start = policy.config.n_obs_steps - 1
+        target = batch["action"][:, start : start + n_action]
+        valid = ~batch["action_is_pad"][:, start : start + n_action]
+        torch.manual_seed(seed)
+        with torch.no_grad():
+            t0 = time.perf_counter()
+            chunk = policy.diffusion.generate_actions(observations)
+            per_frame = (time.perf_counter() - t0) / frames
+        error = ((chunk - target) ** 2).mean(-1)
+        first8 = valid[:, :8]
+        rows[name] = {
+            "mse_executed": float(error[valid].mean()),
+            "mse_first_8": float(error[:, :8][first8].mean()),
+            "chunk_ms_per_frame": round(per_frame * 1000, 2),
+            "env_steps_per_chunk": n_action,
+        }
+        print(name, rows[name], flush=True)
+    record = {
+        "checkpoint": str(checkpoint),
+        "dataset": repo_id,
+        "frames": frames,
+        "seed": seed,
+        "variants": rows,
+        "command": " ".join(["python", *sys.argv]),
+    }
+    from lerobot_korr.rl.evaluation import git_revision, machine_description
+
+    record.update(git_revision=git_revision(REPO), machine=machine_description())
+    out = OUT / f"{checkpoint_label(checkpoint)}_sampler_fidelity_seed{seed}.json"
+    out.write_text(json.dumps(record, indent=2) + "\n")
+    return record
+
+
 def report() -> str:
     rows = [
         "| checkpoint | variant | success | 95 % CI | episodes | wall s | env steps/s |",
@@ -104,11 +179,27 @@ def report() -> str:
             f"| {r['env_steps'] / r['wall_s']:.0f} |"
         )
     table = "\n".join(rows) + "\n"
+    fid = [
+        "| checkpoint | seed | variant | MSE first 8 actions | MSE executed chunk | ms per frame |",
+        "|---|---|---|---|---|---|",
+    ]
+    for path in sorted(OUT.glob("step*_sampler_fidelity_seed*.json")):
+        r = json.loads(path.read_text())
+        for name, v in r["variants"].items():
+            fid.append(
+                f"| {checkpoint_label(Path(r['checkpoint']))} | {r['seed']} | {name} "
+                f"| {v['mse_first_8']:.4f} | {v['mse_executed']:.4f} | {v['chunk_ms_per_frame']:.1f} |"
+            )
     (OUT / "inference.md").write_text(
         "Base sampling variants on the selection seeds (one_leg low w/o, seeds 100000+), "
-        "`python experiments/base_inference.py report`; commands and revisions are in each JSON.\n\n" + table
+        "`python experiments/base_inference.py report`; commands and revisions are in each JSON.\n\n"
+        + table
+        + "\nSampler fidelity offline (`fidelity`): each variant's chunk against the expert's actions on "
+        "512 demo frames, normalized action space; ms per frame of one batched chunk, one thread.\n\n"
+        + "\n".join(fid)
+        + "\n"
     )
-    return table
+    return table + "\n" + "\n".join(fid) + "\n"
 
 
 def main() -> None:
@@ -122,9 +213,21 @@ def main() -> None:
     run_p.add_argument("--episodes", type=int, default=32)
     run_p.add_argument("--num_workers", type=int, default=1)
     sub.add_parser("report", help="write results/base_dp_one_leg_low/selection/inference.md")
+    fid = sub.add_parser("fidelity", help="each variant's chunk error on demo frames, offline")
+    fid.add_argument("--checkpoint", type=Path, required=True)
+    fid.add_argument("--dataset_root", type=Path, default=REPO / "outputs/datasets/one_leg_low200")
+    fid.add_argument("--repo_id", default="local/one_leg_low200")
+    fid.add_argument("--frames", type=int, default=512)
+    fid.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     if args.stage == "run":
         run(args.checkpoint, args.variant or list(VARIANTS), args.episodes, args.num_workers)
+    if args.stage == "fidelity":
+        import torch
+
+        torch.set_num_threads(1)
+        fidelity(args.checkpoint, args.dataset_root, args.repo_id, args.frames, args.seed)
+        return
     print(report())
 
 
