@@ -14,7 +14,11 @@ At a base's low success rates the episodes cannot tell samplers apart, so `fidel
 sampler itself, offline: on fixed demonstration frames (their observation windows, from the
 dataset the base was trained on), each variant's executed chunk against the expert's recorded actions
 (mean squared error in the policy's normalized action space, same noise seed for every variant), and
-the time one batched chunk takes.
+the time one batched chunk takes. `--dataset_root`/`--repo_id` pick other frames, e.g. demos no
+training used, collected at this revision:
+
+    lerobot-korr-collect --task=one_leg --randomness=low --num_episodes=24 --seed=300000 \
+        --repo_id=local/one_leg_low_heldout --root=outputs/datasets/one_leg_low_heldout
 
 A variant is the checkpoint's folder with only `config.json` changed (the weights are linked, not
 copied), so what is measured is exactly what `policies/dp_one_leg_low` would hold with that config.
@@ -96,7 +100,9 @@ def run(checkpoints: list[Path], variants: list[str], episodes: int, num_workers
                 sys.exit(1)
 
 
-def fidelity(checkpoint: Path, dataset_root: Path, repo_id: str, frames: int, seed: int) -> dict:
+def fidelity(
+    checkpoint: Path, dataset_root: Path, repo_id: str, frames: int, seed: int, variants: list[str]
+) -> dict:
     """Each variant's executed-chunk error against the demos and its chunk time (see the docstring)."""
     import time
 
@@ -110,7 +116,7 @@ def fidelity(checkpoint: Path, dataset_root: Path, repo_id: str, frames: int, se
 
     source = variant_dir(checkpoint, "ddpm100_act32")
     config = PreTrainedConfig.from_pretrained(source)
-    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(source))
+    preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(source))
 
     def normalize(columns: dict) -> dict:
         out = preprocessor(dict(columns))
@@ -118,14 +124,16 @@ def fidelity(checkpoint: Path, dataset_root: Path, repo_id: str, frames: int, se
 
     delta = {key: config.observation_delta_indices for key in config.input_features}
     delta["action"] = config.action_delta_indices
-    data = InMemoryFrames.from_dataset(
-        LeRobotDataset(repo_id, root=dataset_root), delta, normalize, config.drop_n_last_frames
-    )
+    dataset = LeRobotDataset(repo_id, root=dataset_root)
+    data = InMemoryFrames.from_dataset(dataset, delta, normalize, config.drop_n_last_frames)
+    # MIN_MAX normalization maps the base's [min, max] to [-1, 1]: half its range gives metres back.
+    stats = next(step.stats for step in postprocessor.steps if getattr(step, "stats", None))["action"]
+    half_range = (torch.as_tensor(stats["max"]) - torch.as_tensor(stats["min"])).float() / 2
     chosen = torch.randperm(len(data), generator=torch.Generator().manual_seed(seed))[:frames]
     batch = data.batch(data.sample_indices[chosen])
     observations = {key: batch[key] for key in config.input_features}
     rows = {}
-    for name in VARIANTS:
+    for name in variants:
         policy = DiffusionPolicy.from_pretrained(variant_dir(checkpoint, name)).eval()
         n_action = policy.config.n_action_steps
         start = policy.config.n_obs_steps - 1
@@ -138,9 +146,14 @@ def fidelity(checkpoint: Path, dataset_root: Path, repo_id: str, frames: int, se
             per_frame = (time.perf_counter() - t0) / frames
         error = ((chunk - target) ** 2).mean(-1)
         first8 = valid[:, :8]
+        position = ((chunk - target)[..., :3] * half_range[:3]).norm(dim=-1)[:, :8][first8]
         rows[name] = {
             "mse_executed": float(error[valid].mean()),
             "mse_first_8": float(error[:, :8][first8].mean()),
+            "position_error_mm_first_8": {
+                "median": round(float(position.median()) * 1000, 2),
+                "p90": round(float(position.quantile(0.9)) * 1000, 2),
+            },
             "chunk_ms_per_frame": round(per_frame * 1000, 2),
             "env_steps_per_chunk": n_action,
         }
@@ -148,6 +161,7 @@ def fidelity(checkpoint: Path, dataset_root: Path, repo_id: str, frames: int, se
     record = {
         "checkpoint": str(checkpoint),
         "dataset": repo_id,
+        "dataset_root": str(dataset_root),
         "frames": frames,
         "seed": seed,
         "variants": rows,
@@ -156,7 +170,10 @@ def fidelity(checkpoint: Path, dataset_root: Path, repo_id: str, frames: int, se
     from lerobot_korr.rl.evaluation import git_revision, machine_description
 
     record.update(git_revision=git_revision(REPO), machine=machine_description())
-    out = OUT / f"{checkpoint_label(checkpoint)}_sampler_fidelity_seed{seed}.json"
+    suffix = "" if variants == list(VARIANTS) else "_" + "_".join(variants)
+    if repo_id != "local/one_leg_low200":
+        suffix += "_" + repo_id.rsplit("/", 1)[-1]
+    out = OUT / f"{checkpoint_label(checkpoint)}_sampler_fidelity_seed{seed}{suffix}.json"
     out.write_text(json.dumps(record, indent=2) + "\n")
     return record
 
@@ -180,15 +197,19 @@ def report() -> str:
         )
     table = "\n".join(rows) + "\n"
     fid = [
-        "| checkpoint | seed | variant | MSE first 8 actions | MSE executed chunk | ms per frame |",
-        "|---|---|---|---|---|---|",
+        "| checkpoint | frames of | seed | variant | MSE first 8 actions | MSE executed chunk "
+        "| position error first 8, median / p90 mm | ms per frame |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for path in sorted(OUT.glob("step*_sampler_fidelity_seed*.json")):
         r = json.loads(path.read_text())
         for name, v in r["variants"].items():
+            pos = v.get("position_error_mm_first_8")
+            position = f"{pos['median']:.1f} / {pos['p90']:.1f}" if pos else "—"
             fid.append(
-                f"| {checkpoint_label(Path(r['checkpoint']))} | {r['seed']} | {name} "
-                f"| {v['mse_first_8']:.4f} | {v['mse_executed']:.4f} | {v['chunk_ms_per_frame']:.1f} |"
+                f"| {checkpoint_label(Path(r['checkpoint']))} | {r['dataset'].rsplit('/', 1)[-1]} "
+                f"| {r['seed']} | {name} | {v['mse_first_8']:.4f} | {v['mse_executed']:.4f} "
+                f"| {position} | {v['chunk_ms_per_frame']:.1f} |"
             )
     (OUT / "inference.md").write_text(
         "Base sampling variants on the selection seeds (one_leg low w/o, seeds 100000+), "
@@ -219,6 +240,7 @@ def main() -> None:
     fid.add_argument("--repo_id", default="local/one_leg_low200")
     fid.add_argument("--frames", type=int, default=512)
     fid.add_argument("--seed", type=int, default=0)
+    fid.add_argument("--variant", action="append", choices=sorted(VARIANTS))
     args = parser.parse_args()
     if args.stage == "run":
         run(args.checkpoint, args.variant or list(VARIANTS), args.episodes, args.num_workers)
@@ -226,7 +248,8 @@ def main() -> None:
         import torch
 
         torch.set_num_threads(1)
-        fidelity(args.checkpoint, args.dataset_root, args.repo_id, args.frames, args.seed)
+        variants = args.variant or list(VARIANTS)
+        fidelity(args.checkpoint, args.dataset_root, args.repo_id, args.frames, args.seed, variants)
         return
     print(report())
 
