@@ -6,12 +6,15 @@ checkpoints were compared on 100,000+).
     python experiments/base_table.py report    # results/base_dp_one_leg_low/table.md and summary.json
 
 Each chunk of `--chunk` episodes is one `lerobot-korr-eval` record under results/base_dp_one_leg_low/,
-so an interrupted evaluation loses at most one chunk and `run` continues where it stopped.
+so an interrupted evaluation loses at most one chunk and `run` continues where it stopped. The chunks
+belong to one policy: `run` records the policy's fingerprint (its config.json and weights) beside them
+and refuses to add chunks of a changed policy to them.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import subprocess
 import sys
@@ -36,7 +39,41 @@ def chunk_path(out: Path, randomness: str, disturbed: bool, start: int) -> Path:
     return out / f"{randomness}_{'w' if disturbed else 'wo'}_{start}.json"
 
 
+FINGERPRINT = "policy_fingerprint.json"
+
+
+def fingerprint(policy: str) -> str:
+    """sha256 of a local policy's config.json and model.safetensors: what its chunks measured."""
+    folder = Path(policy) if Path(policy).is_absolute() else REPO / policy
+    digest = hashlib.sha256()
+    for name in ("config.json", "model.safetensors"):
+        path = folder / name
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} is missing: base_table evaluates a local policy folder")
+        digest.update(name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def check_fingerprint(policy: str, out: Path) -> None:
+    """Record the policy the chunks in `out` measure, or refuse a different one."""
+    record = out / FINGERPRINT
+    now = {"policy": policy, "sha256": fingerprint(policy)}
+    if record.exists():
+        saved = json.loads(record.read_text())
+        if saved["sha256"] != now["sha256"]:
+            chunks = sorted(p.name for p in out.glob("*_w*_*.json"))
+            raise SystemExit(
+                f"{out} holds chunks of another policy ({saved['policy']}, sha256 {saved['sha256'][:12]}); "
+                f"{policy} is now {now['sha256'][:12]}. Move those {len(chunks)} chunks and {FINGERPRINT} "
+                "away (or pass another --out) before measuring the new one."
+            )
+        return
+    record.write_text(json.dumps(now, indent=2) + "\n")
+
+
 def run(policy: str, out: Path, chunk: int, settings: list[tuple[str, bool, int]]) -> None:
+    check_fingerprint(policy, out)
     for randomness, disturbed, episodes in settings:
         for start in range(SEED, SEED + episodes, chunk):
             path = chunk_path(out, randomness, disturbed, start)

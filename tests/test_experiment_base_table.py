@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -59,5 +61,34 @@ def test_chunks_merge_into_one_cell_and_existing_chunks_are_skipped(tmp_path, mo
     monkeypatch.setattr(
         table.subprocess, "run", lambda cmd, cwd: ran.append(cmd) or type("R", (), {"returncode": 0})
     )
-    table.run("some/policy", tmp_path, 24, [("low", False, 72)])
+    policy = tmp_path / "policy"
+    policy.mkdir()
+    (policy / "config.json").write_text('{"type": "diffusion"}')
+    (policy / "model.safetensors").write_bytes(b"weights")
+    table.run(str(policy), tmp_path, 24, [("low", False, 72)])
     assert [c[5] for c in ran] == ["--seed=200048"] and ran[0][6] == "--n_episodes=24"
+
+
+def test_run_refuses_chunks_of_another_policy(tmp_path, monkeypatch):
+    """The chunks measure one policy: a changed config or weights stops `run` before anything runs."""
+    table = _module()
+    policy = tmp_path / "policy"
+    policy.mkdir()
+    (policy / "config.json").write_text('{"num_inference_steps": null}')
+    (policy / "model.safetensors").write_bytes(b"weights")
+    out = tmp_path / "out"
+    out.mkdir()
+    ran = []
+    monkeypatch.setattr(
+        table.subprocess, "run", lambda cmd, cwd: ran.append(cmd) or type("R", (), {"returncode": 0})
+    )
+    table.run(str(policy), out, 24, [("low", False, 24)])
+    assert len(ran) == 1
+    (out / "low_wo_200000.json").write_text(json.dumps(_record(200000, 24, 1)))
+    (policy / "config.json").write_text('{"num_inference_steps": 16}')
+    with pytest.raises(SystemExit, match="chunks of another policy"):
+        table.run(str(policy), out, 24, [("low", False, 48)])
+    assert len(ran) == 1 and (out / "low_wo_200000.json").exists()
+    (policy / "config.json").write_text('{"num_inference_steps": null}')
+    table.run(str(policy), out, 24, [("low", False, 48)])
+    assert [c[5] for c in ran] == ["--seed=200000", "--seed=200024"]
