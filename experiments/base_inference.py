@@ -38,6 +38,7 @@ BIN = Path(sys.executable).parent
 OUT = REPO / "results" / "base_dp_one_leg_low" / "selection"
 VARIANT_ROOT = REPO / "outputs" / "base_inference"
 SEED = 100_000
+TRAINING_DEMOS = "local/one_leg_low200"
 # name -> (noise_scheduler_type, num_inference_steps, n_action_steps); None steps = all 100 (DDPM)
 VARIANTS: dict[str, tuple[str, int | None, int]] = {
     "ddpm100_act32": ("DDPM", None, 32),
@@ -51,11 +52,17 @@ VARIANTS: dict[str, tuple[str, int | None, int]] = {
 }
 
 
-def variant_dir(checkpoint: Path, name: str) -> Path:
-    """`checkpoint` (a pretrained_model folder or its parent) with config.json set to variant `name`."""
+def pretrained_folder(checkpoint: Path) -> Path:
+    """The policy folder of `checkpoint`: itself, or its pretrained_model (lerobot-train's layout)."""
     source = checkpoint / "pretrained_model" if (checkpoint / "pretrained_model").is_dir() else checkpoint
     if not (source / "config.json").is_file():
         raise FileNotFoundError(f"{source} holds no config.json: not a LeRobot checkpoint")
+    return source
+
+
+def variant_dir(checkpoint: Path, name: str) -> Path:
+    """`checkpoint` (a pretrained_model folder or its parent) with config.json set to variant `name`."""
+    source = pretrained_folder(checkpoint)
     scheduler, steps, n_action = VARIANTS[name]
     target = VARIANT_ROOT / f"{checkpoint_label(checkpoint)}_{name}"
     target.mkdir(parents=True, exist_ok=True)
@@ -114,18 +121,11 @@ def fidelity(
 
     from lerobot_korr.imitation.frames import InMemoryFrames
 
-    source = variant_dir(checkpoint, "ddpm100_act32")
+    source = pretrained_folder(checkpoint)
     config = PreTrainedConfig.from_pretrained(source)
     preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(source))
 
-    def normalize(columns: dict) -> dict:
-        out = preprocessor(dict(columns))
-        return {key: out[key].float().cpu() for key in columns}
-
-    delta = {key: config.observation_delta_indices for key in config.input_features}
-    delta["action"] = config.action_delta_indices
-    dataset = LeRobotDataset(repo_id, root=dataset_root)
-    data = InMemoryFrames.from_dataset(dataset, delta, normalize, config.drop_n_last_frames)
+    data = InMemoryFrames.for_policy(LeRobotDataset(repo_id, root=dataset_root), config, preprocessor)
     # MIN_MAX normalization maps the base's [min, max] to [-1, 1]: half its range gives metres back.
     stats = next(step.stats for step in postprocessor.steps if getattr(step, "stats", None))["action"]
     half_range = (torch.as_tensor(stats["max"]) - torch.as_tensor(stats["min"])).float() / 2
@@ -171,7 +171,7 @@ def fidelity(
 
     record.update(git_revision=git_revision(REPO), machine=machine_description())
     suffix = "" if variants == list(VARIANTS) else "_" + "_".join(variants)
-    if repo_id != "local/one_leg_low200":
+    if repo_id != TRAINING_DEMOS:
         suffix += "_" + repo_id.rsplit("/", 1)[-1]
     out = OUT / f"{checkpoint_label(checkpoint)}_sampler_fidelity_seed{seed}{suffix}.json"
     out.write_text(json.dumps(record, indent=2) + "\n")
@@ -197,7 +197,7 @@ def report() -> str:
         )
     table = "\n".join(rows) + "\n"
     fid = [
-        "| checkpoint | frames of | seed | variant | MSE first 8 actions | MSE executed chunk "
+        "| checkpoint | frames | seed | variant | MSE first 8 actions | MSE executed chunk "
         "| position error first 8, median / p90 mm | ms per frame |",
         "|---|---|---|---|---|---|---|---|",
     ]
@@ -207,7 +207,8 @@ def report() -> str:
             pos = v.get("position_error_mm_first_8")
             position = f"{pos['median']:.1f} / {pos['p90']:.1f}" if pos else "—"
             fid.append(
-                f"| {checkpoint_label(Path(r['checkpoint']))} | {r['dataset'].rsplit('/', 1)[-1]} "
+                f"| {checkpoint_label(Path(r['checkpoint']))} "
+                f"| {r['frames']} of {r['dataset'].rsplit('/', 1)[-1]} "
                 f"| {r['seed']} | {name} | {v['mse_first_8']:.4f} | {v['mse_executed']:.4f} "
                 f"| {position} | {v['chunk_ms_per_frame']:.1f} |"
             )
@@ -216,7 +217,7 @@ def report() -> str:
         "`python experiments/base_inference.py report`; commands and revisions are in each JSON.\n\n"
         + table
         + "\nSampler fidelity offline (`fidelity`): each variant's chunk against the expert's actions on "
-        "512 demo frames, normalized action space; ms per frame of one batched chunk, one thread.\n\n"
+        "demo frames, normalized action space; ms per frame of one batched chunk, one thread.\n\n"
         + "\n".join(fid)
         + "\n"
     )
@@ -237,7 +238,7 @@ def main() -> None:
     fid = sub.add_parser("fidelity", help="each variant's chunk error on demo frames, offline")
     fid.add_argument("--checkpoint", type=Path, required=True)
     fid.add_argument("--dataset_root", type=Path, default=REPO / "outputs/datasets/one_leg_low200")
-    fid.add_argument("--repo_id", default="local/one_leg_low200")
+    fid.add_argument("--repo_id", default=TRAINING_DEMOS)
     fid.add_argument("--frames", type=int, default=512)
     fid.add_argument("--seed", type=int, default=0)
     fid.add_argument("--variant", action="append", choices=sorted(VARIANTS))

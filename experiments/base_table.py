@@ -62,7 +62,7 @@ def check_fingerprint(policy: str, out: Path) -> None:
     if record.exists():
         saved = json.loads(record.read_text())
         if saved["sha256"] != now["sha256"]:
-            chunks = sorted(p.name for p in out.glob("*_w*_*.json"))
+            chunks = list(out.glob("*_w*_*.json"))
             raise SystemExit(
                 f"{out} holds chunks of another policy ({saved['policy']}, sha256 {saved['sha256'][:12]}); "
                 f"{policy} is now {now['sha256'][:12]}. Move those {len(chunks)} chunks and {FINGERPRINT} "

@@ -77,6 +77,19 @@ class InMemoryFrames:
             drop_n_last_frames,
         )
 
+    @classmethod
+    def for_policy(cls, dataset, config, preprocessor: Callable[[dict], dict]) -> InMemoryFrames:
+        """The windows `config`'s policy trains on, from `dataset`, normalized by `preprocessor`."""
+        delta = {key: config.observation_delta_indices for key in config.input_features}
+        delta["action"] = config.action_delta_indices
+
+        def normalize(columns: dict[str, Tensor]) -> dict[str, Tensor]:
+            # The saved preprocessor's own normalizer, so training sees exactly what inference will.
+            out = preprocessor(dict(columns))
+            return {key: out[key].float().cpu() for key in columns}
+
+        return cls.from_dataset(dataset, delta, normalize, config.drop_n_last_frames)
+
     def __len__(self) -> int:
         return len(self.sample_indices)
 

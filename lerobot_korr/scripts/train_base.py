@@ -156,11 +156,7 @@ class BaseTrainer:
         self.preprocessor, self.postprocessor = make_pre_post_processors(
             cfg.policy, dataset_stats=dataset.meta.stats
         )
-        delta = {key: cfg.policy.observation_delta_indices for key in cfg.policy.input_features}
-        delta["action"] = cfg.policy.action_delta_indices
-        self.frames = InMemoryFrames.from_dataset(
-            dataset, delta, self._normalize, drop_n_last_frames=cfg.policy.drop_n_last_frames
-        )
+        self.frames = InMemoryFrames.for_policy(dataset, cfg.policy, self.preprocessor)
         self.num_episodes = dataset.meta.total_episodes
         self.train_cfg = _pipeline_config(cfg)
         self.optimizer, self.scheduler = make_optimizer_and_scheduler(self.train_cfg, self.policy)
@@ -194,11 +190,6 @@ class BaseTrainer:
         else:
             out.mkdir(parents=True, exist_ok=True)
             _write_atomically(record, json.dumps(_config_record(self.cfg), indent=2))
-
-    def _normalize(self, columns: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        # The saved preprocessor's own normalizer, so training sees exactly what inference will.
-        out = self.preprocessor(dict(columns))
-        return {key: out[key].float().cpu() for key in columns}
 
     # --- the update: lerobot-train's update_policy, on an in-memory batch --------------------
     def train_step(self) -> dict[str, float]:
