@@ -43,6 +43,9 @@ TRAINING_DEMOS = "local/one_leg_low200"
 VARIANTS: dict[str, tuple[str, int | None, int]] = {
     "ddpm100_act32": ("DDPM", None, 32),
     "ddpm16_act32": ("DDPM", 16, 32),
+    "ddpm16_act16": ("DDPM", 16, 16),
+    "ddpm16_act8": ("DDPM", 16, 8),
+    "ddpm100_act8": ("DDPM", None, 8),
     "ddim16_act32": ("DDIM", 16, 32),
     "ddim16_act16": ("DDIM", 16, 16),
     "ddim16_act8": ("DDIM", 16, 8),
@@ -77,15 +80,22 @@ def variant_dir(checkpoint: Path, name: str) -> Path:
 
 
 def checkpoint_label(checkpoint: Path) -> str:
-    name = checkpoint.name if checkpoint.name != "pretrained_model" else checkpoint.parent.name
-    return f"step{int(name):06d}" if name.isdigit() else name
+    """`step020000` for the first run's checkpoints (runs/dp_one_leg_low), `h16-step002000` for those of
+    runs/dp_one_leg_low_h16, and so on: the run's suffix names it."""
+    folder = checkpoint.parent if checkpoint.name == "pretrained_model" else checkpoint
+    name = folder.name
+    if not name.isdigit():
+        return name
+    run = folder.parent.parent.name if folder.parent.name == "checkpoints" else ""
+    suffix = run.removeprefix("dp_one_leg_low").lstrip("_").replace("_", "-")
+    return f"{suffix + '-' if suffix else ''}step{int(name):06d}"
 
 
-def run(checkpoints: list[Path], variants: list[str], episodes: int, num_workers: int) -> None:
+def run(checkpoints: list[Path], variants: list[str], episodes: int, num_workers: int, seed: int) -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     for checkpoint in checkpoints:
         for name in variants:
-            out = OUT / f"{checkpoint_label(checkpoint)}_{name}_low_wo_{SEED}.json"
+            out = OUT / f"{checkpoint_label(checkpoint)}_{name}_low_wo_{seed}.json"
             if out.exists():
                 continue
             policy = variant_dir(checkpoint, name)
@@ -95,7 +105,7 @@ def run(checkpoints: list[Path], variants: list[str], episodes: int, num_workers
                 "--env.task=one_leg",
                 "--env.randomness=low",
                 "--env.disturbance=false",
-                f"--seed={SEED}",
+                f"--seed={seed}",
                 f"--n_episodes={episodes}",
                 "--num_envs=8",
                 f"--num_workers={num_workers}",
@@ -183,7 +193,7 @@ def report() -> str:
         "| checkpoint | variant | success | 95 % CI | episodes | wall s | env steps/s |",
         "|---|---|---|---|---|---|---|",
     ]
-    for path in sorted(OUT.glob("step*_*_low_wo_*.json")):
+    for path in sorted(OUT.glob("*step*_*_low_wo_*.json")):
         r = json.loads(path.read_text())
         label, _, rest = path.stem.partition("_")
         variant = rest.rsplit("_low_wo_", 1)[0]
@@ -201,7 +211,7 @@ def report() -> str:
         "| position error first 8, median / p90 mm | ms per frame |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for path in sorted(OUT.glob("step*_sampler_fidelity_seed*.json")):
+    for path in sorted(OUT.glob("*step*_sampler_fidelity_seed*.json")):
         r = json.loads(path.read_text())
         for name, v in r["variants"].items():
             pos = v.get("position_error_mm_first_8")
@@ -234,6 +244,7 @@ def main() -> None:
     run_p.add_argument("--variant", action="append", choices=sorted(VARIANTS))
     run_p.add_argument("--episodes", type=int, default=32)
     run_p.add_argument("--num_workers", type=int, default=1)
+    run_p.add_argument("--seed", type=int, default=SEED, help="first seed (selection seeds are 100000+)")
     sub.add_parser("report", help="write results/base_dp_one_leg_low/selection/inference.md")
     fid = sub.add_parser("fidelity", help="each variant's chunk error on demo frames, offline")
     fid.add_argument("--checkpoint", type=Path, required=True)
@@ -244,7 +255,7 @@ def main() -> None:
     fid.add_argument("--variant", action="append", choices=sorted(VARIANTS))
     args = parser.parse_args()
     if args.stage == "run":
-        run(args.checkpoint, args.variant or list(VARIANTS), args.episodes, args.num_workers)
+        run(args.checkpoint, args.variant or list(VARIANTS), args.episodes, args.num_workers, args.seed)
     if args.stage == "fidelity":
         import torch
 

@@ -301,3 +301,50 @@ def test_sigterm_saves_a_checkpoint_that_resumes(dataset_root: Path, tmp_path: P
     saved_step = json.loads((last / "training_state/training_step.json").read_text())["step"]
     assert saved_step >= 3
     assert not list((out / "checkpoints").glob(".*tmp"))  # no half-written checkpoint left behind
+
+
+def test_min_max_floor_widens_only_narrow_dimensions() -> None:
+    import numpy as np
+    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+
+    from lerobot_korr.imitation.stats import floor_min_max_range
+
+    stats = {
+        "observation.environment_state": {
+            "min": np.array([0.30, 0.0500, 1.0]),
+            "max": np.array([0.33, 0.0501, 1.0]),
+        },
+        "action": {"min": np.array([0.0]), "max": np.array([0.005])},
+    }
+    features = {
+        "observation.environment_state": PolicyFeature(FeatureType.ENV, (3,)),
+        "action": PolicyFeature(FeatureType.ACTION, (1,)),
+    }
+    norm = {"ENV": NormalizationMode.MIN_MAX, "ACTION": NormalizationMode.IDENTITY}
+    out = floor_min_max_range(stats, features, norm, 0.02)
+    env = out["observation.environment_state"]
+    np.testing.assert_allclose(env["min"], [0.30, 0.04005, 0.99])  # a 3 cm range stays; the others get 2 cm
+    np.testing.assert_allclose(env["max"], [0.33, 0.06005, 1.01])
+    np.testing.assert_array_equal(out["action"]["max"], [0.005])  # not MIN_MAX: untouched
+    np.testing.assert_array_equal(stats["observation.environment_state"]["max"], [0.33, 0.0501, 1.0])
+    assert floor_min_max_range(stats, features, norm, 0.0)["observation.environment_state"]["min"][1] == 0.05
+    with pytest.raises(ValueError, match="floor"):
+        floor_min_max_range(stats, features, norm, -1.0)
+    with pytest.raises(KeyError, match="action"):
+        floor_min_max_range({}, features, {"ACTION": NormalizationMode.MIN_MAX}, 0.02)
+
+
+def test_trainer_saves_floored_stats_for_a_normalized_env_state(dataset_root: Path, tmp_path: Path) -> None:
+    """With ENV in the normalization mapping and a floor, the saved preprocessor normalizes
+    `observation.environment_state` with stats whose every range is at least the floor."""
+    from lerobot.configs.types import NormalizationMode
+
+    from lerobot_korr.scripts.train_base import BaseTrainer
+
+    cfg = _cfg(dataset_root, tmp_path / "run", steps=2, min_max_range_floor=100.0)
+    cfg.policy.normalization_mapping = {**cfg.policy.normalization_mapping, "ENV": NormalizationMode.MIN_MAX}
+    path = BaseTrainer(cfg).run() / "pretrained_model"
+    saved = load_file(next(path.glob("policy_preprocessor_step_*_normalizer_processor.safetensors")))
+    span = saved["observation.environment_state.max"] - saved["observation.environment_state.min"]
+    assert torch.all(span >= 100.0 - 1e-3)  # far wider than the synthetic data spans
+    assert json.loads((path / "config.json").read_text())["normalization_mapping"]["ENV"] == "MIN_MAX"

@@ -39,6 +39,7 @@ from tqdm import tqdm
 
 from lerobot_korr.imitation.ema import EMA
 from lerobot_korr.imitation.frames import EpochSampler, InMemoryFrames
+from lerobot_korr.imitation.stats import floor_min_max_range
 
 CHECKPOINTS = "checkpoints"
 PRETRAINED = "pretrained_model"
@@ -79,6 +80,11 @@ class TrainBaseConfig:
     # Threads for torch; 0 keeps torch's default (one per core). Use 1 when other work shares the
     # machine: OpenMP threads that spin for a busy core slow each step several times over.
     torch_num_threads: int = 0
+    # Widen every MIN_MAX-normalized dimension's [min, max] to at least this range (in the feature's
+    # units) before it is saved with the processors; 0 keeps the dataset's stats, as lerobot-train does.
+    # Matters once `--policy.normalization_mapping` normalizes ENV (LeRobot's diffusion default leaves
+    # `observation.environment_state` raw): see lerobot_korr/imitation/stats.py.
+    min_max_range_floor: float = 0.0
 
 
 def _config_record(cfg: TrainBaseConfig) -> dict:
@@ -153,9 +159,13 @@ class BaseTrainer:
 
         dataset = LeRobotDataset(cfg.dataset.repo_id, root=cfg.dataset.root, episodes=cfg.dataset.episodes)
         self.policy = make_policy(cfg.policy, ds_meta=dataset.meta)
-        self.preprocessor, self.postprocessor = make_pre_post_processors(
-            cfg.policy, dataset_stats=dataset.meta.stats
+        stats = floor_min_max_range(
+            dataset.meta.stats,
+            {**cfg.policy.input_features, **cfg.policy.output_features},
+            cfg.policy.normalization_mapping,
+            cfg.min_max_range_floor,
         )
+        self.preprocessor, self.postprocessor = make_pre_post_processors(cfg.policy, dataset_stats=stats)
         self.frames = InMemoryFrames.for_policy(dataset, cfg.policy, self.preprocessor)
         self.num_episodes = dataset.meta.total_episodes
         self.train_cfg = _pipeline_config(cfg)
