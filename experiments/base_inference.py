@@ -1,10 +1,11 @@
 """How to sample the base: diffusion scheduler, inference steps and actions executed per chunk, measured.
 
-The base was trained with LeRobot's diffusion defaults (horizon 64, 32 actions per chunk, DDPM with
-100 denoising steps). Sampling is a choice made after training: DDIM with few steps runs the same
-epsilon-prediction network at a fraction of the cost, and executing fewer actions of each chunk closes
-the loop more often. This script scores each sampling variant of one or more checkpoints on the
-selection seeds (100,000+, never used by the base table's seeds 200,000+):
+A diffusion base is trained with DDPM's 100 noise levels; sampling is a choice made after training:
+DDPM or DDIM with fewer steps runs the same epsilon-prediction network at a fraction of the cost, and
+executing fewer actions of each chunk closes the loop more often (the variants `act32`/`act16` need a
+horizon-64 base like the first run's, runs/dp_one_leg_low; the committed base has horizon 16). This
+script scores each sampling variant of one or more checkpoints on the selection seeds (100,000+, never
+used by the base table's seeds 200,000+):
 
     python experiments/base_inference.py run --checkpoint=runs/dp_one_leg_low/checkpoints/020000
     python experiments/base_inference.py report

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -118,6 +120,8 @@ def main() -> None:
         return sum(r[key] is not None for r in rows)
 
     screw = np.array([r["screw"] for r in rows])
+    from lerobot_korr.rl.evaluation import git_revision, machine_description
+
     summary = {
         "policy": args.policy,
         "randomness": args.randomness,
@@ -129,6 +133,9 @@ def main() -> None:
         "engaged": count("engaged"),
         "screw_over_half": int(np.sum(screw > 0.5)),
         "success": count("success"),
+        "command": " ".join(["python", *sys.argv]),
+        "git_revision": git_revision(Path(__file__).resolve().parents[1]),
+        "machine": machine_description(),
         "episodes_detail": rows,
     }
     print(json.dumps({k: v for k, v in summary.items() if k != "episodes_detail"}, indent=1))
