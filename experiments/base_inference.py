@@ -46,6 +46,7 @@ VARIANTS: dict[str, tuple[str, int | None, int]] = {
     "ddpm16_act32": ("DDPM", 16, 32),
     "ddpm16_act16": ("DDPM", 16, 16),
     "ddpm16_act8": ("DDPM", 16, 8),
+    "ddpm16_act4": ("DDPM", 16, 4),
     "ddpm100_act8": ("DDPM", None, 8),
     "ddim16_act32": ("DDIM", 16, 32),
     "ddim16_act16": ("DDIM", 16, 16),

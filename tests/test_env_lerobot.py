@@ -226,6 +226,49 @@ def test_expert_dataset_round_trip(tmp_path):
     assert first["task"] == env.task_description
 
 
+def test_execution_noise_comes_in_held_bursts_and_touches_only_the_position():
+    from lerobot_korr.scripts.collect_demos import ExecutionNoise
+
+    action = np.arange(10, dtype=np.float32)
+    noise = ExecutionNoise(0.01, steps=5, every=10, seed=3)
+    out = np.stack([noise(action) for _ in range(3000)])
+    np.testing.assert_array_equal(out[:, 3:], np.broadcast_to(action[3:], (3000, 7)))
+    offsets = out[:, :3] - action[:3]
+    noisy = np.any(offsets != 0, axis=1)
+    # A burst holds one offset for 5 steps; between bursts one starts with probability 1/10 a step.
+    starts = np.flatnonzero(noisy & ~np.r_[False, noisy[:-1]])
+    for start in starts[:-1]:
+        length = np.argmin(noisy[start:]) if not noisy[start:].all() else len(noisy) - start
+        assert length % 5 == 0
+        for block in range(start, start + length, 5):
+            np.testing.assert_array_equal(offsets[block : block + 5], np.broadcast_to(offsets[block], (5, 3)))
+    assert 0.2 < noisy.mean() < 0.45  # 5 / (5 + 10) on average
+    assert 0.007 < offsets[noisy].std() < 0.013
+    again = ExecutionNoise(0.01, steps=5, every=10, seed=3)
+    np.testing.assert_array_equal(np.stack([again(action) for _ in range(3000)]), out)
+    assert ExecutionNoise(0.0, steps=5, every=10, seed=3)(action) is action
+    with pytest.raises(ValueError, match="action_noise"):
+        ExecutionNoise(-0.01, steps=5, every=10, seed=3)
+
+
+def test_noisy_collection_records_the_experts_action_not_the_executed_one(monkeypatch):
+    from lerobot_korr.scripts import collect_demos
+
+    collect_demos._init_worker(collect_demos._env_kwargs(CollectConfig(task="reach")), (0.01, 5, 4))
+    env = collect_demos._WORKER_ENV
+    executed = []
+    step = env.step
+    monkeypatch.setattr(env, "step", lambda a: (executed.append(np.array(a)), step(a))[1])
+    episode = collect_demos.run_episode(5)
+    executed = np.stack(executed)
+    assert episode["success"] and len(executed) == len(episode["action"])
+    np.testing.assert_array_equal(executed[:, 3:], episode["action"][:, 3:])
+    moved = np.any(executed[:, :3] != episode["action"][:, :3], axis=1)
+    assert moved.any() and not moved.all()
+    clean, _ = env.reset(seed=5)  # the scene is the seed's own: noise has a stream of its own
+    np.testing.assert_allclose(episode["state"][0], clean["agent_pos"], atol=1e-6)
+
+
 def test_failed_episodes_are_dropped_unless_kept(tmp_path):
     # With a 3-step cap the reach expert cannot arrive: every episode fails.
     cfg = CollectConfig(

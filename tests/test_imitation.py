@@ -166,6 +166,34 @@ def test_resumed_run_matches_uninterrupted(dataset_root: Path, tmp_path: Path) -
     assert [r["step"] for r in rows] == [2, 4, 6]
 
 
+def test_finished_run_trains_further_with_a_larger_steps(dataset_root: Path, tmp_path: Path) -> None:
+    from lerobot_korr.scripts.train_base import BaseTrainer
+
+    def cfg(out: Path, **overrides):
+        c = _cfg(dataset_root, out, **overrides)
+        c.policy.scheduler_warmup_steps = 2  # past the warm-up the 6- and 12-step cosines differ
+        return c
+
+    out = tmp_path / "run"
+    BaseTrainer(cfg(out, steps=6)).run()
+    with pytest.raises(ValueError, match="already at step 6"):
+        BaseTrainer(cfg(out, steps=4, resume=True))
+    further = BaseTrainer(cfg(out, steps=12, resume=True))
+    assert further.step == 6
+    # From its first update on, the rate is the 12-step schedule's at step 6, not the 6-step one's 0.
+    sched = BaseTrainer(cfg(tmp_path / "fresh", steps=12)).scheduler
+    expected = [base * fn(6) for base, fn in zip(sched.base_lrs, sched.lr_lambdas, strict=True)]
+    assert expected[0] > 0.4 * sched.base_lrs[0]
+    assert [g["lr"] for g in further.optimizer.param_groups] == pytest.approx(expected)
+    further.run()
+    assert (out / "checkpoints/last").resolve().name == "000012"
+    assert json.loads((out / "train_base_config.json").read_text())["steps"] == 12
+    legs = json.loads((out / "schedule_legs.json").read_text())
+    assert legs == [{"steps": 6, "from_step": 0}, {"steps": 12, "from_step": 6}]
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [2, 4, 6, 8, 10, 12]
+
+
 def test_resume_and_output_dir_errors(dataset_root: Path, tmp_path: Path) -> None:
     from lerobot_korr.scripts.train_base import BaseTrainer
 

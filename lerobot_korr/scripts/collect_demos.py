@@ -59,6 +59,16 @@ class CollectConfig:
     render_quality: str = "fast"
     # Parallel worker processes; default: all cores.
     num_workers: int | None = None
+    # DART-style noise (Laskey et al., 2017): now and then the env executes the expert's gripper position
+    # plus an offset (each component drawn with this standard deviation in metres, held for
+    # `action_noise_steps` control steps, a burst starting on average every `action_noise_every` steps)
+    # while the dataset records the expert's own action. The expert's actions are absolute targets and it
+    # tracks measured poses, so the demos then show the way back from the small errors a learned policy
+    # makes, not only the expert's own path. (Noise on every step stalls the expert: its moves end on
+    # millimetre tolerances.) 0 records the expert acting alone.
+    action_noise: float = 0.0
+    action_noise_steps: int = 10
+    action_noise_every: int = 40
 
 
 def _features(cfg: CollectConfig, n_env_state: int, state_names: list[str]) -> dict:
@@ -92,14 +102,45 @@ def _env_kwargs(cfg: CollectConfig) -> dict:
     }
 
 
+class ExecutionNoise:
+    """Offset bursts on the executed position: a burst holds one Gaussian offset (`std` per axis) for
+    `steps` steps; between bursts one starts with probability 1/`every` a step."""
+
+    def __init__(self, std: float, steps: int, every: int, seed: int) -> None:
+        if std < 0 or steps < 1 or every < 1:
+            raise ValueError(
+                "action_noise must be >= 0 and action_noise_steps, action_noise_every >= 1, "
+                f"got {std}, {steps} and {every}"
+            )
+        self.std, self.steps, self.every = std, steps, every
+        # Its own stream per episode seed: the env's randomness is untouched, so the same seeds give the
+        # same initial scenes with or without noise.
+        self.rng = np.random.default_rng([seed, 0x4E4F495345])
+        self.offset, self.left = np.zeros(3), 0
+
+    def __call__(self, action: np.ndarray) -> np.ndarray:
+        if self.std == 0:
+            return action
+        if self.left == 0 and self.rng.random() < 1.0 / self.every:
+            self.offset, self.left = self.std * self.rng.standard_normal(3), self.steps
+        if self.left == 0:
+            return action
+        self.left -= 1
+        executed = action.copy()
+        executed[:3] += self.offset
+        return executed
+
+
 _WORKER_ENV = None
+_WORKER_NOISE = (0.0, 1, 1)
 
 
-def _init_worker(env_kwargs: dict) -> None:
-    global _WORKER_ENV
+def _init_worker(env_kwargs: dict, noise: tuple[float, int, int] = (0.0, 1, 1)) -> None:
+    global _WORKER_ENV, _WORKER_NOISE
     from lerobot_korr.envs.furniture_env import FurnitureEnv
 
     _WORKER_ENV = FurnitureEnv(**env_kwargs)
+    _WORKER_NOISE = noise
 
 
 def run_episode(seed: int) -> dict:
@@ -110,6 +151,7 @@ def run_episode(seed: int) -> dict:
     obs, info = env.reset(seed=seed)
     expert = make_expert(env)
     expert.reset()
+    noise = ExecutionNoise(*_WORKER_NOISE, seed=seed)
     steps: dict[str, list] = {
         k: [] for k in ("state", "env_state", "image", "action", "reward", "done", "step_success")
     }
@@ -120,7 +162,7 @@ def run_episode(seed: int) -> dict:
         steps["env_state"].append(obs["environment_state"])
         if "pixels" in obs:
             steps["image"].append(obs["pixels"])
-        obs, reward, terminated, truncated, info = env.step(action)
+        obs, reward, terminated, truncated, info = env.step(noise(action))
         done = terminated or truncated
         steps["action"].append(action)
         steps["reward"].append(reward)
@@ -137,6 +179,8 @@ def collect(cfg: CollectConfig) -> dict:
 
     if cfg.num_episodes < 1:
         raise ValueError(f"num_episodes must be at least 1, got {cfg.num_episodes}")
+    noise = (cfg.action_noise, cfg.action_noise_steps, cfg.action_noise_every)
+    ExecutionNoise(*noise, seed=0)  # refuses bad values before any work
     probe = FurnitureEnv(**_env_kwargs(cfg))  # validates task and level before any work
     bodies = probe.furniture_task.state_bodies
     description = probe.task_description
@@ -163,7 +207,7 @@ def collect(cfg: CollectConfig) -> dict:
     seeds = range(cfg.seed, cfg.seed + cfg.num_episodes)
     successes, kept = 0, 0
     ctx = mp.get_context("forkserver")
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(_env_kwargs(cfg),)) as pool:
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(_env_kwargs(cfg), noise)) as pool:
         bar = tqdm(
             pool.imap(run_episode, seeds), total=cfg.num_episodes, desc=f"expert {cfg.task}/{cfg.randomness}"
         )
@@ -206,7 +250,9 @@ def collect_cli(cfg: CollectConfig) -> None:
     summary = collect(cfg)
     print(
         f"Expert success rate on {cfg.task}/{cfg.randomness}"
-        f"{' with disturbances' if cfg.disturbance else ''}: {summary['success_rate']:.1%} "
+        f"{' with disturbances' if cfg.disturbance else ''}"
+        f"{f' with {cfg.action_noise * 1000:g} mm execution noise' if cfg.action_noise else ''}: "
+        f"{summary['success_rate']:.1%} "
         f"({summary['episodes']} episodes, seeds {cfg.seed}-{cfg.seed + cfg.num_episodes - 1})"
     )
     print(

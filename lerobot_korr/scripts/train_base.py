@@ -3,7 +3,8 @@
     lerobot-korr-train-base --dataset.repo_id=local/one_leg_low200 \\
         --dataset.root=outputs/datasets/one_leg_low200 --output_dir=outputs/base/one_leg_low \\
         --policy.down_dims='[64,128,256]' --steps=60000 --batch_size=128
-    # the same command with --resume=true continues a killed run
+    # the same command with --resume=true continues a killed run; with a larger --steps as well it
+    # trains a finished run further (the cosine schedule is rebuilt for the new total)
 
 It writes what `lerobot-train` writes, in the same layout: `checkpoints/<step>/pretrained_model`
 (the policy's `config.json`, `model.safetensors`, saved pre/post-processors and `train_config.json`)
@@ -47,6 +48,7 @@ TRAINING_STATE = "training_state"
 RUN_CONFIG = "train_base_config.json"
 ONLINE_WEIGHTS = "online_model.safetensors"
 LOOP_STATE = "loop_state.json"
+STEPS_RECORD = "schedule_legs.json"
 
 
 @dataclass
@@ -74,7 +76,10 @@ class TrainBaseConfig:
     seed: int = 1000
     save_freq: int = 5_000
     log_freq: int = 200
-    # Continue from output_dir/checkpoints/last with the same configuration.
+    # Continue from output_dir/checkpoints/last with the same configuration. `steps` alone may differ:
+    # a larger value trains a finished run further. LeRobot's cosine schedule is a function of the
+    # total, so the learning rate continues from where the new schedule stands at the resumed step
+    # (a warm restart: half the peak when the total doubles).
     resume: bool = False
     ema: EMAConfig = field(default_factory=EMAConfig)
     # Threads for torch; 0 keeps torch's default (one per core). Use 1 when other work shares the
@@ -186,12 +191,21 @@ class BaseTrainer:
                 )
             saved = json.loads(record.read_text())
             now = _config_record(self.cfg)
-            diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+            diff = sorted(k for k in set(saved) | set(now) if k != "steps" and saved.get(k) != now.get(k))
             if diff:
                 raise ValueError(
                     f"--resume=true with a configuration that differs from the run in {out} in: "
                     f"{', '.join(diff)}. Resume with the original flags, or start a new --output_dir."
                 )
+            done = self._saved_step()
+            if self.cfg.steps < done:
+                raise ValueError(
+                    f"--steps={self.cfg.steps} but the run in {out} is already at step {done}: "
+                    f"pass --steps of at least {done} to resume it"
+                )
+            if saved.get("steps") != self.cfg.steps:
+                _write_atomically(record, json.dumps(now, indent=2))
+            self._record_legs(out, first=(saved.get("steps"), 0), resumed_at=done)
         elif out.exists() and any(out.iterdir()):
             raise FileExistsError(
                 f"{out} already holds files; pass --resume=true to continue that run, "
@@ -200,6 +214,24 @@ class BaseTrainer:
         else:
             out.mkdir(parents=True, exist_ok=True)
             _write_atomically(record, json.dumps(_config_record(self.cfg), indent=2))
+            self._record_legs(out, first=(self.cfg.steps, 0), resumed_at=0)
+
+    def _record_legs(self, out: Path, first: tuple[int, int], resumed_at: int) -> None:
+        """Each total the run was trained towards and the step it took over at: how its schedule went."""
+        path = out / STEPS_RECORD
+        if path.exists():
+            legs = json.loads(path.read_text())
+        else:  # a run from before this record: its first leg is the total it was started with
+            legs = [{"steps": first[0], "from_step": first[1]}]
+        if legs[-1]["steps"] != self.cfg.steps:
+            legs.append({"steps": self.cfg.steps, "from_step": resumed_at})
+        _write_atomically(path, json.dumps(legs, indent=2))
+
+    def _saved_step(self) -> int:
+        last = self.checkpoints / "last"
+        if not (self.cfg.resume and last.exists()):
+            return 0
+        return int(json.loads((last / TRAINING_STATE / "training_step.json").read_text())["step"])
 
     # --- the update: lerobot-train's update_policy, on an in-memory batch --------------------
     def train_step(self) -> dict[str, float]:
@@ -266,6 +298,16 @@ class BaseTrainer:
         state_dir = checkpoint / TRAINING_STATE
         self.policy.load_state_dict(load_file(state_dir / ONLINE_WEIGHTS))
         step, self.optimizer, self.scheduler = load_training_state(checkpoint, self.optimizer, self.scheduler)
+        if hasattr(self.scheduler, "lr_lambdas"):
+            # The saved rate belongs to the saved total; a run trained further takes the new schedule's
+            # rate at this step from its first update on (the same value when the total is unchanged).
+            rates = [
+                base * fn(self.scheduler.last_epoch)
+                for base, fn in zip(self.scheduler.base_lrs, self.scheduler.lr_lambdas, strict=True)
+            ]
+            for group, rate in zip(self.optimizer.param_groups, rates, strict=True):
+                group["lr"] = rate
+            self.scheduler._last_lr = rates
         loop = json.loads((state_dir / LOOP_STATE).read_text())
         self.sampler.load_state_dict(loop["sampler"])
         if self.ema is not None:
