@@ -254,6 +254,9 @@ def test_execution_noise_comes_in_held_bursts_and_touches_only_the_position():
 def test_noisy_collection_records_the_experts_action_not_the_executed_one(monkeypatch):
     from lerobot_korr.scripts import collect_demos
 
+    # The worker's globals are set here in the test process: restored afterwards.
+    monkeypatch.setattr(collect_demos, "_WORKER_ENV", collect_demos._WORKER_ENV)
+    monkeypatch.setattr(collect_demos, "_WORKER_NOISE", collect_demos._WORKER_NOISE)
     collect_demos._init_worker(collect_demos._env_kwargs(CollectConfig(task="reach")), (0.01, 5, 4))
     env = collect_demos._WORKER_ENV
     executed = []
