@@ -131,11 +131,12 @@ class ExecutionNoise:
         return executed
 
 
+NO_NOISE = (0.0, 1, 1)  # ExecutionNoise's (std, steps, every) that leaves every action as it is
 _WORKER_ENV = None
-_WORKER_NOISE = (0.0, 1, 1)
+_WORKER_NOISE = NO_NOISE
 
 
-def _init_worker(env_kwargs: dict, noise: tuple[float, int, int] = (0.0, 1, 1)) -> None:
+def _init_worker(env_kwargs: dict, noise: tuple[float, int, int] = NO_NOISE) -> None:
     global _WORKER_ENV, _WORKER_NOISE
     from lerobot_korr.envs.furniture_env import FurnitureEnv
 

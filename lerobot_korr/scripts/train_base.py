@@ -205,7 +205,7 @@ class BaseTrainer:
                 )
             if saved.get("steps") != self.cfg.steps:
                 _write_atomically(record, json.dumps(now, indent=2))
-            self._record_legs(out, first=(saved.get("steps"), 0), resumed_at=done)
+            self._record_legs(out, first_total=saved.get("steps"), resumed_at=done)
         elif out.exists() and any(out.iterdir()):
             raise FileExistsError(
                 f"{out} already holds files; pass --resume=true to continue that run, "
@@ -214,24 +214,24 @@ class BaseTrainer:
         else:
             out.mkdir(parents=True, exist_ok=True)
             _write_atomically(record, json.dumps(_config_record(self.cfg), indent=2))
-            self._record_legs(out, first=(self.cfg.steps, 0), resumed_at=0)
+            self._record_legs(out, first_total=self.cfg.steps, resumed_at=0)
 
-    def _record_legs(self, out: Path, first: tuple[int, int], resumed_at: int) -> None:
+    def _record_legs(self, out: Path, first_total: int, resumed_at: int) -> None:
         """Each total the run was trained towards and the step it took over at: how its schedule went."""
         path = out / STEPS_RECORD
         if path.exists():
             legs = json.loads(path.read_text())
         else:  # a run from before this record: its first leg is the total it was started with
-            legs = [{"steps": first[0], "from_step": first[1]}]
+            legs = [{"steps": first_total, "from_step": 0}]
         if legs[-1]["steps"] != self.cfg.steps:
             legs.append({"steps": self.cfg.steps, "from_step": resumed_at})
         _write_atomically(path, json.dumps(legs, indent=2))
 
     def _saved_step(self) -> int:
+        from lerobot.common.train_utils import load_training_step
+
         last = self.checkpoints / "last"
-        if not (self.cfg.resume and last.exists()):
-            return 0
-        return int(json.loads((last / TRAINING_STATE / "training_step.json").read_text())["step"])
+        return load_training_step(last / TRAINING_STATE) if last.exists() else 0
 
     # --- the update: lerobot-train's update_policy, on an in-memory batch --------------------
     def train_step(self) -> dict[str, float]:
