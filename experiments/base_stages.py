@@ -5,9 +5,10 @@ help. Runs in-process envs in rounds (one process), so it costs about what `lero
 
 Stages, each counted once per episode: the tabletop flush in the fixture corner (within 1 cm in x and
 y), a leg lifted 3 cm off the table, a leg engaged in a socket's thread, the largest screw fraction
-reached, and success. `closest_mm` is the smallest offset across a socket's axis of the mating end of a
-leg off the table (held), upright (axis within 26 degrees) and less than 2 cm above the socket's seat:
-engaging takes 3.5 mm. `--output` writes the record as JSON.
+reached, and success. `closest_mm` (at socket `closest_site`) is the smallest offset across a socket's
+axis of the mating end of a leg off the table (held), upright (axis within 26 degrees) and less than
+2 cm above the socket's seat: engaging takes 3.5 mm. `final_gap_mm` is how far (x, y) the tabletop
+stands from flush in the corner when the episode ends. `--output` writes the record as JSON.
 """
 
 from __future__ import annotations
@@ -69,6 +70,8 @@ def main() -> None:
                 screw=0.0,
                 success=None,
                 closest_mm=None,
+                closest_site=None,
+                final_gap_mm=None,
             )
             for i in range(len(envs))
         ]
@@ -88,6 +91,7 @@ def main() -> None:
                 s = stage[i]
                 corner = d.mocap_pos[task.fixture_mocap][:2]
                 gap = corner - pieces.TABLETOP_HALF - d.xpos[task.tabletop_id][:2]
+                s["final_gap_mm"] = [round(1000 * float(g), 1) for g in gap]
                 if s["cornered"] is None and np.all(np.abs(gap) < 0.01):
                     s["cornered"] = step
                 legs_z = d.xpos[task.leg_ids][:, 2]
@@ -100,7 +104,7 @@ def main() -> None:
                         if -0.005 < end[2] < 0.02 and axis[2] > 0.9:
                             off = 1000 * float(np.linalg.norm(end[:2]))
                             if s["closest_mm"] is None or off < s["closest_mm"]:
-                                s["closest_mm"] = round(off, 1)
+                                s["closest_mm"], s["closest_site"] = round(off, 1), site
                 engaged = np.flatnonzero(task.threads.engaged >= 0)
                 if len(engaged):
                     if s["engaged"] is None:
@@ -132,6 +136,7 @@ def main() -> None:
         "lifted": count("lifted"),
         "engaged": count("engaged"),
         "screw_over_half": int(np.sum(screw > 0.5)),
+        "flush_at_end": sum(max(map(abs, r["final_gap_mm"])) < 10 for r in rows),
         "success": count("success"),
         "command": " ".join(["python", *sys.argv]),
         "git_revision": git_revision(Path(__file__).resolve().parents[1]),
