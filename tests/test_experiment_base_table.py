@@ -1,22 +1,14 @@
 """experiments/base_table.py: chunk records merge into one cell per setting with its Wilson interval, a
 setting without records says so, and `run` skips the chunks that exist."""
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
-
-REPO = Path(__file__).resolve().parents[1]
+from experiment_modules import load_experiment
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("base_table", REPO / "experiments" / "base_table.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_experiment("base_table")
 
 
 def _record(seed: int, n: int, k: int) -> dict:

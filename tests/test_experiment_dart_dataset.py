@@ -2,24 +2,17 @@
 tolerance are dropped, the rest are merged with the clean demos into one LeRobot dataset, and an existing
 output is refused."""
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from experiment_modules import load_experiment
 from policy_fixtures import ACTION_DIM, ENV_STATE_DIM, FPS, STATE_DIM
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("dart_dataset", REPO / "experiments" / "dart_dataset.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_experiment("dart_dataset")
 
 
 def _dataset(root: Path, repo_id: str, x_offsets: list[float], length: int = 6) -> None:

@@ -2,24 +2,20 @@
 budget extended by resuming, every policy evaluated in the four settings, the table, the JSON summary,
 both plots and portable exported policies that load from a moved folder."""
 
-import importlib.util
 import json
 import shutil
 import sys
 from pathlib import Path
 
 import pytest
+from experiment_modules import load_experiment
 from rl_fixtures import make_tiny_base
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _experiment_module():
-    spec = importlib.util.spec_from_file_location("resip_vs_korr", REPO / "experiments" / "resip_vs_korr.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    return load_experiment("resip_vs_korr")
 
 
 def _run_in_process(command: list[str]) -> None:
