@@ -7,10 +7,6 @@ import pytest
 from experiment_modules import load_experiment
 
 
-def _module():
-    return load_experiment("base_table")
-
-
 def _record(seed: int, n: int, k: int) -> dict:
     return {
         "episodes": n,
@@ -23,7 +19,7 @@ def _record(seed: int, n: int, k: int) -> dict:
 
 
 def test_chunks_merge_into_one_cell_and_existing_chunks_are_skipped(tmp_path, monkeypatch):
-    table = _module()
+    table = load_experiment("base_table")
     (tmp_path / "low_wo_200000.json").write_text(json.dumps(_record(200000, 24, 3)))
     (tmp_path / "low_wo_200024.json").write_text(json.dumps(_record(200024, 24, 1)))
     text = table.report(tmp_path)
@@ -63,7 +59,7 @@ def test_chunks_merge_into_one_cell_and_existing_chunks_are_skipped(tmp_path, mo
 
 def test_run_refuses_chunks_of_another_policy(tmp_path, monkeypatch):
     """The chunks measure one policy: a changed config or weights stops `run` before anything runs."""
-    table = _module()
+    table = load_experiment("base_table")
     policy = tmp_path / "policy"
     policy.mkdir()
     (policy / "config.json").write_text('{"num_inference_steps": null}')

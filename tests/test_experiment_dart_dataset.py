@@ -11,10 +11,6 @@ from experiment_modules import load_experiment
 from policy_fixtures import ACTION_DIM, ENV_STATE_DIM, FPS, STATE_DIM
 
 
-def _module():
-    return load_experiment("dart_dataset")
-
-
 def _dataset(root: Path, repo_id: str, x_offsets: list[float], length: int = 6) -> None:
     """One episode per offset; the commanded x sweeps [0.40, 0.50] m plus that offset."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -42,7 +38,7 @@ def _dataset(root: Path, repo_id: str, x_offsets: list[float], length: int = 6) 
 
 
 def test_noisy_episodes_outside_the_clean_range_are_dropped_and_the_rest_merged(tmp_path):
-    dart = _module()
+    dart = load_experiment("dart_dataset")
     _dataset(tmp_path / "clean", "local/clean", [0.0, 0.0])
     # inside; 1 cm past the clean maximum (kept at 2 cm tolerance); 5 cm past it; 3 cm below the minimum
     _dataset(tmp_path / "noisy", "local/noisy", [0.0, 0.01, 0.05, -0.03])

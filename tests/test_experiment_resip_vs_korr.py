@@ -14,10 +14,6 @@ from rl_fixtures import make_tiny_base
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _experiment_module():
-    return load_experiment("resip_vs_korr")
-
-
 def _run_in_process(command: list[str]) -> None:
     """The experiment's commands, run by their entry points in this process: a new interpreter per command
     (17 of them) would spend most of the test importing LeRobot."""
@@ -40,7 +36,7 @@ def _run_in_process(command: list[str]) -> None:
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
-    exp_mod = _experiment_module()
+    exp_mod = load_experiment("resip_vs_korr")
     monkeypatch.setattr(exp_mod, "_run", _run_in_process)
     monkeypatch.chdir(REPO)  # the commands name the config relative to the repository, as recorded
     base = make_tiny_base(tmp_path / "base")
