@@ -212,3 +212,39 @@ def test_ik_tracks_pose_targets():
     achieved = matrix_from_rot6d(obs["agent_pos"][3:9])
     angle = np.degrees(np.arccos(np.clip((np.trace(rot.T @ achieved) - 1) / 2, -1, 1)))
     assert angle < 1.0
+
+
+def test_expert_push_shortfall_leaves_the_tabletop_short_and_still_assembles():
+    def push(shortfall):
+        env = FurnitureEnv(randomness="low")
+        env.reset(seed=0)
+        expert = make_expert(env, push_shortfall=shortfall)
+        expert.reset()
+        for _ in range(60):  # the push ends by step ~40, the leg is lifted at ~75
+            env.step(expert.act())
+        return env, expert, env.world.data.xpos[env.furniture_task.tabletop_id][:2].copy()
+
+    _, _, flush = push((0.0, 0.0))
+    env, expert, short = push((0.03, 0.01))
+    # The flush push stops on the fixture's walls 3 mm before its target, the short one on its target.
+    np.testing.assert_allclose(flush - short, [0.03, 0.01], atol=0.005)
+    for _ in range(env.episode_length - 60):
+        *_, terminated, truncated, info = env.step(expert.act())
+        if terminated or truncated:
+            break
+    assert info["is_success"] and terminated
+    with pytest.raises(ValueError, match="push_shortfall"):
+        make_expert(env, push_shortfall=(-0.01, 0.0))
+
+
+def test_push_shortfall_draws_are_seeded_and_bounded():
+    from lerobot_korr.scripts.collect_demos import CollectConfig, collect, push_shortfall
+
+    draws = np.stack([push_shortfall(0.05, seed) for seed in range(200)])
+    assert draws.min() >= 0 and draws.max() <= 0.05 and draws.std() > 0.01
+    np.testing.assert_array_equal(push_shortfall(0.05, 7), draws[7])
+    np.testing.assert_array_equal(push_shortfall(0.0, 7), [0.0, 0.0])
+    with pytest.raises(ValueError, match="push_shortfall applies to"):
+        collect(CollectConfig(task="reach", push_shortfall=0.02, num_episodes=1))
+    with pytest.raises(ValueError, match="push_shortfall must be >= 0"):
+        collect(CollectConfig(task="one_leg", push_shortfall=-0.02, num_episodes=1))

@@ -177,8 +177,14 @@ class FixtureExpert(Expert):
 
     task_type: type
 
-    def __init__(self, env: FurnitureEnv, **kwargs):
+    def __init__(self, env: FurnitureEnv, push_shortfall=(0.0, 0.0), **kwargs):
         super().__init__(env, **kwargs)
+        # How far (x, y, m) short of flush the push leaves the tabletop. Flush pushes put it within about
+        # a centimetre of one pose, and a policy trained on those demos learns the socket's world position
+        # rather than reading it from the state; demos with varied shortfalls break that shortcut.
+        self.push_shortfall = np.asarray(push_shortfall, dtype=float)
+        if self.push_shortfall.shape != (2,) or np.any(self.push_shortfall < 0):
+            raise ValueError(f"push_shortfall must be two non-negative distances (m), got {push_shortfall}")
         if not isinstance(env.furniture_task, self.task_type):
             raise ValueError(
                 f"{type(self).__name__} needs the {self.task_type.name} task, got {env.furniture_task.name}"
@@ -237,8 +243,8 @@ class FixtureExpert(Expert):
         waypoints = [
             (np.minimum(centre[:2], corner - sweep), top_yaw),
             (np.minimum(centre[:2], corner - sweep), final_yaw),
-            (corner - half - 0.015, final_yaw),
-            (corner - half + 0.003, final_yaw),
+            (corner - half - 0.015 - self.push_shortfall, final_yaw),
+            (corner - half + 0.003 - self.push_shortfall, final_yaw),
         ]
         plate_xy, plate_yaw = centre[:2].copy(), top_yaw
         for goal_xy, goal_yaw in waypoints:
@@ -452,8 +458,9 @@ EXPERTS = {
 }
 
 
-def make_expert(env: FurnitureEnv) -> Expert:
+def make_expert(env: FurnitureEnv, **kwargs) -> Expert:
+    """The task's expert; `kwargs` go to its constructor (e.g. `push_shortfall` for the fixture tasks)."""
     name = env.furniture_task.name
     if name not in EXPERTS:
         raise ValueError(f"No scripted expert for task {name!r}; experts exist for: {', '.join(EXPERTS)}")
-    return EXPERTS[name](env)
+    return EXPERTS[name](env, **kwargs)

@@ -69,6 +69,12 @@ class CollectConfig:
     action_noise: float = 0.0
     action_noise_steps: int = 10
     action_noise_every: int = 40
+    # The fixture tasks (one_leg, round_table): each episode the expert stops the tabletop's push short of
+    # flush in the fixture corner by an offset drawn uniformly from [0, push_shortfall] m along x and along
+    # y (its own stream per episode seed), then assembles there. Flush pushes leave the tabletop within
+    # about a centimetre of one pose, and a policy trained on them inserts where the socket usually is
+    # instead of where it is now. 0: always flush.
+    push_shortfall: float = 0.0
 
 
 def _features(cfg: CollectConfig, n_env_state: int, state_names: list[str]) -> dict:
@@ -131,17 +137,28 @@ class ExecutionNoise:
         return executed
 
 
+def push_shortfall(max_shortfall: float, seed: int) -> np.ndarray:
+    """The episode's (x, y) push shortfall, uniform in [0, max_shortfall]; its own stream per episode seed,
+    apart from the env's and the execution noise's."""
+    if max_shortfall == 0:
+        return np.zeros(2)
+    return np.random.default_rng([seed, 0x5055534820]).uniform(0.0, max_shortfall, size=2)
+
+
+FIXTURE_TASKS = ("one_leg", "round_table")
 NO_NOISE = (0.0, 1, 1)  # ExecutionNoise's (std, steps, every) that leaves every action as it is
 _WORKER_ENV = None
 _WORKER_NOISE = NO_NOISE
+_WORKER_SHORTFALL = 0.0
 
 
-def _init_worker(env_kwargs: dict, noise: tuple[float, int, int] = NO_NOISE) -> None:
-    global _WORKER_ENV, _WORKER_NOISE
+def _init_worker(env_kwargs: dict, noise: tuple[float, int, int] = NO_NOISE, shortfall: float = 0.0) -> None:
+    global _WORKER_ENV, _WORKER_NOISE, _WORKER_SHORTFALL
     from lerobot_korr.envs.furniture_env import FurnitureEnv
 
     _WORKER_ENV = FurnitureEnv(**env_kwargs)
     _WORKER_NOISE = noise
+    _WORKER_SHORTFALL = shortfall
 
 
 def run_episode(seed: int) -> dict:
@@ -150,7 +167,8 @@ def run_episode(seed: int) -> dict:
 
     env = _WORKER_ENV
     obs, info = env.reset(seed=seed)
-    expert = make_expert(env)
+    options = {"push_shortfall": push_shortfall(_WORKER_SHORTFALL, seed)} if _WORKER_SHORTFALL else {}
+    expert = make_expert(env, **options)
     expert.reset()
     noise = ExecutionNoise(*_WORKER_NOISE, seed=seed)
     steps: dict[str, list] = {
@@ -182,6 +200,13 @@ def collect(cfg: CollectConfig) -> dict:
         raise ValueError(f"num_episodes must be at least 1, got {cfg.num_episodes}")
     noise = (cfg.action_noise, cfg.action_noise_steps, cfg.action_noise_every)
     ExecutionNoise(*noise, seed=0)  # refuses bad values before any work
+    if cfg.push_shortfall < 0:
+        raise ValueError(f"push_shortfall must be >= 0 (m), got {cfg.push_shortfall}")
+    if cfg.push_shortfall and cfg.task not in FIXTURE_TASKS:
+        raise ValueError(
+            f"push_shortfall applies to the tasks with a fixture push ({', '.join(FIXTURE_TASKS)}), "
+            f"not {cfg.task!r}"
+        )
     probe = FurnitureEnv(**_env_kwargs(cfg))  # validates task and level before any work
     bodies = probe.furniture_task.state_bodies
     description = probe.task_description
@@ -208,7 +233,9 @@ def collect(cfg: CollectConfig) -> dict:
     seeds = range(cfg.seed, cfg.seed + cfg.num_episodes)
     successes, kept = 0, 0
     ctx = mp.get_context("forkserver")
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(_env_kwargs(cfg), noise)) as pool:
+    with ctx.Pool(
+        workers, initializer=_init_worker, initargs=(_env_kwargs(cfg), noise, cfg.push_shortfall)
+    ) as pool:
         bar = tqdm(
             pool.imap(run_episode, seeds), total=cfg.num_episodes, desc=f"expert {cfg.task}/{cfg.randomness}"
         )
@@ -252,7 +279,8 @@ def collect_cli(cfg: CollectConfig) -> None:
     print(
         f"Expert success rate on {cfg.task}/{cfg.randomness}"
         f"{' with disturbances' if cfg.disturbance else ''}"
-        f"{f' with {cfg.action_noise * 1000:g} mm execution noise' if cfg.action_noise else ''}: "
+        f"{f' with {cfg.action_noise * 1000:g} mm execution noise' if cfg.action_noise else ''}"
+        f"{f' with pushes up to {cfg.push_shortfall * 1000:g} mm short' if cfg.push_shortfall else ''}: "
         f"{summary['success_rate']:.1%} "
         f"({summary['episodes']} episodes, seeds {cfg.seed}-{cfg.seed + cfg.num_episodes - 1})"
     )
