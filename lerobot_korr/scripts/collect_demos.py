@@ -140,12 +140,13 @@ class ExecutionNoise:
 def push_shortfall(max_shortfall: float, seed: int) -> np.ndarray:
     """The episode's (x, y) push shortfall, uniform in [0, max_shortfall]; its own stream per episode seed,
     apart from the env's and the execution noise's."""
+    if max_shortfall < 0:
+        raise ValueError(f"push_shortfall must be >= 0 (m), got {max_shortfall}")
     if max_shortfall == 0:
         return np.zeros(2)
     return np.random.default_rng([seed, 0x5055534820]).uniform(0.0, max_shortfall, size=2)
 
 
-FIXTURE_TASKS = ("one_leg", "round_table")
 NO_NOISE = (0.0, 1, 1)  # ExecutionNoise's (std, steps, every) that leaves every action as it is
 _WORKER_ENV = None
 _WORKER_NOISE = NO_NOISE
@@ -200,13 +201,16 @@ def collect(cfg: CollectConfig) -> dict:
         raise ValueError(f"num_episodes must be at least 1, got {cfg.num_episodes}")
     noise = (cfg.action_noise, cfg.action_noise_steps, cfg.action_noise_every)
     ExecutionNoise(*noise, seed=0)  # refuses bad values before any work
-    if cfg.push_shortfall < 0:
-        raise ValueError(f"push_shortfall must be >= 0 (m), got {cfg.push_shortfall}")
-    if cfg.push_shortfall and cfg.task not in FIXTURE_TASKS:
-        raise ValueError(
-            f"push_shortfall applies to the tasks with a fixture push ({', '.join(FIXTURE_TASKS)}), "
-            f"not {cfg.task!r}"
-        )
+    push_shortfall(cfg.push_shortfall, seed=0)  # refuses a negative one before any work
+    if cfg.push_shortfall:
+        from lerobot_korr.envs.experts import EXPERTS, FixtureExpert
+
+        fixture_tasks = [name for name, expert in EXPERTS.items() if issubclass(expert, FixtureExpert)]
+        if cfg.task not in fixture_tasks:
+            raise ValueError(
+                f"push_shortfall applies to the tasks with a fixture push ({', '.join(fixture_tasks)}), "
+                f"not {cfg.task!r}"
+            )
     probe = FurnitureEnv(**_env_kwargs(cfg))  # validates task and level before any work
     bodies = probe.furniture_task.state_bodies
     description = probe.task_description
