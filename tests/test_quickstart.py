@@ -55,9 +55,9 @@ def test_budget_becomes_whole_iterations_with_spaced_clean_evaluations(tmp_path,
     cfg = QuickstartConfig(base_policy_path=str(base_dir), output_dir=str(tmp_path / "qs"))
     train_cfg, path, full_env_steps = train_config(cfg, base_dir)
     assert path == REPO / "configs" / "train" / "korr_one_leg_low.yaml"
-    # one_leg: 16 envs x 700 steps = 11,200 env steps an iteration; 150k rounds up to 14 iterations.
-    assert train_cfg.num_iterations == 14
-    assert train_cfg.eval.freq == 7 and not train_cfg.eval.at_start and not train_cfg.eval.with_disturbance
+    # one_leg: 16 envs x 700 steps = 11,200 env steps an iteration; 33,600 is 3 iterations.
+    assert train_cfg.num_iterations == 3
+    assert train_cfg.eval.freq == 3 and not train_cfg.eval.at_start and not train_cfg.eval.with_disturbance
     assert train_cfg.policy.base_policy_path == str(base_dir) and not train_cfg.resume
     assert train_cfg.output_dir == tmp_path / "qs" / "train"
     assert full_env_steps == 500 * 16 * 700
@@ -65,7 +65,7 @@ def test_budget_becomes_whole_iterations_with_spaced_clean_evaluations(tmp_path,
     overridden, *_ = train_config(
         QuickstartConfig(**{**cfg.__dict__, "num_envs": 8, "num_workers": 0}), base_dir
     )
-    assert (overridden.num_envs, overridden.num_workers, overridden.num_iterations) == (8, 0, 27)
+    assert (overridden.num_envs, overridden.num_workers, overridden.num_iterations) == (8, 0, 6)
 
     (tmp_path / "qs" / "train").mkdir(parents=True)
     (tmp_path / "qs" / "train" / "stray.txt").write_text("not a run")

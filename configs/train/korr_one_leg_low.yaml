@@ -13,7 +13,11 @@ policy:
   dynamics: koopman
   obs_lift_dim: 256
   action_scale: 0.1
-  init_log_std: -1.0
+  # The paper's -1.0 buries the committed base's successes in exploration noise: sampled from a fresh
+  # residual (std 0.1 * e^-1 of the normalized action, ~3-8 mm of position a step) it succeeded in 1 of
+  # 96 episodes against 11 of 96 for its mean; -3.0 kept 3 of 96, and the damage is the position
+  # noise alone (results/exploration_noise_one_leg_low.md).
+  init_log_std: -3.0
   learn_std: false
   detach_dynamics_from_rl: false
   push_to_hub: false

@@ -216,8 +216,10 @@ def evaluate(
     max_steps: int,
     on_episode: Callable[[bool], None] | None = None,
     on_step: Callable[[np.ndarray, Tensor, Tensor], None] | None = None,
+    deterministic: bool = True,
 ) -> EpisodeStats:
-    """Success rate of the deterministic residual (its mean) over episodes on seeds seed..seed+n-1.
+    """Success rate of the deterministic residual (its mean) over episodes on seeds seed..seed+n-1;
+    `deterministic=False` samples the residual as training rollouts do.
 
     Envs are run in rounds of `num_envs`; each counts its first episode only. An episode still running
     after `max_steps` counts as a failure. The returned episodes are in seed order, so episode i is seed
@@ -238,7 +240,7 @@ def evaluate(
         for step in range(max_steps):
             batch = observation_to_batch(obs, device)
             check_finite_observation(batch, f"evaluation step {step}")
-            x, _, _, a_exe, env_action = policy_step(policy, batch, deterministic=True)
+            x, _, _, a_exe, env_action = policy_step(policy, batch, deterministic=deterministic)
             if on_step is not None:
                 episodes = np.where(active, round_index * num_envs + np.arange(num_envs), -1)
                 on_step(episodes, x, a_exe)

@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """`lerobot-korr-quickstart`: the README's main job, on a short budget.
 
-    lerobot-korr-quickstart                # the committed base on one_leg low, ~150k training env steps
-    lerobot-korr-quickstart --env_steps=50000 --eval_episodes=16 --output_dir=outputs/quick2
+    lerobot-korr-quickstart                # the committed base on one_leg low, 33,600 training env steps
+    lerobot-korr-quickstart --env_steps=112000 --eval_episodes=64 --output_dir=outputs/quick2
 
 1. evaluates the base on fixed seeds, through a fresh `korr` around it (its residual's last layer starts
    at zero, so it acts exactly as the base);
@@ -48,12 +48,12 @@ class QuickstartConfig:
     # configs/train/korr_one_leg_low.yaml.
     train_config: str | None = None
     # Training budget in env steps, rounded up to whole iterations (num_envs x steps_per_iteration each).
-    # 150k is about 10 minutes on 2 cores with a small base (~250 env steps/s for the whole loop,
-    # results/bench_train_2core.txt).
-    env_steps: int = 150_000
+    # 33,600 is 3 iterations of the train config: with the committed base and the evaluations below the
+    # whole job takes about 10 minutes on 2 cores (results/quickstart_fresh_clone_2core.txt).
+    env_steps: int = 33_600
     # Evaluations during training, evenly spaced, the last after the final iteration; the best one's policy
     # is the refined policy. They use the train config's eval seeds, not `eval_seed`.
-    train_evaluations: int = 2
+    train_evaluations: int = 1
     # Episodes of the base and of the refined policy, on seeds eval_seed .. eval_seed + eval_episodes - 1
     # (held out from training and from its evaluations).
     eval_episodes: int = 32
