@@ -57,6 +57,7 @@ def test_budget_becomes_whole_iterations_with_spaced_clean_evaluations(tmp_path,
     assert path == REPO / "configs" / "train" / "korr_one_leg_low.yaml"
     # one_leg: 16 envs x 700 steps = 11,200 env steps an iteration; 33,600 is 3 iterations.
     assert train_cfg.num_iterations == 3
+    assert train_cfg.eval.n_episodes == cfg.eval_episodes == 16
     assert train_cfg.eval.freq == 3 and not train_cfg.eval.at_start and not train_cfg.eval.with_disturbance
     assert train_cfg.policy.base_policy_path == str(base_dir) and not train_cfg.resume
     assert train_cfg.output_dir == tmp_path / "qs" / "train"

@@ -119,6 +119,28 @@ def test_evaluation_uses_the_residual_mean(policy, monkeypatch):
     assert seen and all(seen)
 
 
+def test_evaluation_can_sample_the_residual_as_rollouts_do(policy):
+    def executed(deterministic: bool) -> list[list[float]]:
+        actions: list[list[float]] = []
+        torch.manual_seed(0)
+        env = PointVecEnv(PointEnvConfig(episode_length=4), 2)
+        evaluate(
+            policy,
+            env,
+            2,
+            2,
+            0,
+            "cpu",
+            5,
+            on_step=lambda _, __, a_exe: actions.append(a_exe.flatten().tolist()),
+            deterministic=deterministic,
+        )
+        return actions
+
+    # Same seeds and noise stream: the same sampled actions, and not the mean's.
+    assert executed(False) == executed(False) != executed(True)
+
+
 def test_unfinished_evaluation_episode_counts_as_failure(policy):
     env = PointVecEnv(PointEnvConfig(episode_length=100, success_tolerance=0.0), 2)
     stats = evaluate(policy, env, 2, 2, 0, "cpu", max_steps=4)

@@ -15,8 +15,8 @@ policy:
   action_scale: 0.1
   # The paper's -1.0 buries the committed base's successes in exploration noise: sampled from a fresh
   # residual (std 0.1 * e^-1 of the normalized action, ~3-8 mm of position a step) it succeeded in 1 of
-  # 96 episodes against 11 of 96 for its mean; -3.0 kept 3 of 96, and the damage is the position
-  # noise alone (results/exploration_noise_one_leg_low.md).
+  # 64 episodes against 6 of 64 for its mean; -3.0 kept 2 of 64, and the damage is done by the noise on
+  # the position (results/exploration_noise_one_leg_low.md).
   init_log_std: -3.0
   learn_std: false
   detach_dynamics_from_rl: false

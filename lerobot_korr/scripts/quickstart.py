@@ -55,8 +55,10 @@ class QuickstartConfig:
     # is the refined policy. They use the train config's eval seeds, not `eval_seed`.
     train_evaluations: int = 1
     # Episodes of the base and of the refined policy, on seeds eval_seed .. eval_seed + eval_episodes - 1
-    # (held out from training and from its evaluations).
-    eval_episodes: int = 32
+    # (held out from training and from its evaluations), and of each training evaluation. Each evaluation
+    # of 16 costs about a minute and a half on 2 cores with the committed base; 16 episodes tell a
+    # working pipeline from a broken one, not one policy from another (the 95 % interval of 1/16 is 1-28 %).
+    eval_episodes: int = 16
     eval_seed: int = 2_000_000
     # Parallel envs for those two evaluations.
     eval_num_envs: int = 16
@@ -115,6 +117,7 @@ def train_config(cfg: QuickstartConfig, base: Path) -> tuple[Any, Path, int]:
     train_cfg.num_iterations = max(1, math.ceil(cfg.env_steps / (train_cfg.num_envs * steps)))
     # The base is evaluated here, on held-out seeds; the trainer's own evaluations only pick the best.
     train_cfg.eval.at_start = False
+    train_cfg.eval.n_episodes = cfg.eval_episodes
     train_cfg.eval.with_disturbance = False
     train_cfg.eval.select_best_by = "clean"
     train_cfg.eval.freq = max(1, math.ceil(train_cfg.num_iterations / cfg.train_evaluations))
