@@ -5,6 +5,7 @@ import errno
 import json
 import math
 import os
+import shutil
 import signal
 from pathlib import Path
 
@@ -309,3 +310,18 @@ def test_wandb_logging_the_lerobot_way(tmp_path, base_dir, monkeypatch):
     cfg = train_config(tmp_path, base_dir, num_iterations=1)
     cfg.wandb.enable, cfg.wandb.project, cfg.wandb.mode = True, "korr-tests", "disabled"
     assert train(cfg, make_env=make_point_env).iterations == 1
+
+
+def test_resume_after_moving_the_run_and_its_base_together(tmp_path, base_dir):
+    # A committed run and the base beside it, cloned elsewhere: the train config's absolute base path
+    # is stale there, the policy's relative one is not.
+    shutil.copytree(base_dir, tmp_path / "a" / "base")
+    train(train_config(tmp_path / "a", tmp_path / "a" / "base", num_iterations=1), make_env=make_point_env)
+    shutil.move(tmp_path / "a", tmp_path / "b")
+    moved = train_config(tmp_path / "b", tmp_path / "b" / "base", num_iterations=2, resume=True)
+    assert train(moved, make_env=make_point_env).iterations == 2
+    # Another base at the new place is still refused.
+    shutil.copytree(base_dir, tmp_path / "other")
+    other = train_config(tmp_path / "b", tmp_path / "other", num_iterations=3, resume=True)
+    with pytest.raises(ValueError, match=r"policy\.base_policy_path"):
+        train(other, make_env=make_point_env)

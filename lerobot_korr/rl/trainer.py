@@ -69,6 +69,19 @@ PolicyFactory = Callable[[KORRTrainConfig, Path | None], Any]
 EnvFactory = Callable[[Any, int, int], Any]
 
 
+def base_beside_save(save_dir: Path) -> str | None:
+    """The local base a `korr` save's own config.json points to, relative to the save, when that folder
+    exists; None for a Hub base or one that did not move with the save."""
+    config = save_dir / "config.json"
+    if not config.is_file():
+        return None
+    reference = json.loads(config.read_text()).get("base_policy_path")
+    if not isinstance(reference, str) or not reference.startswith(("./", "../")):
+        return None
+    candidate = (save_dir / reference).resolve()
+    return str(candidate) if candidate.is_dir() else None
+
+
 class FeatureMismatchError(ValueError):
     """The env's observation/action features differ from the base policy's."""
 
@@ -479,6 +492,12 @@ class Trainer:
             )
         saved_cfg_path = ckpt / PRETRAINED_DIR / TRAIN_CONFIG_NAME
         saved = KORRTrainConfig.load(saved_cfg_path)
+        moved_base = base_beside_save(ckpt / PRETRAINED_DIR)
+        if moved_base is not None:
+            # The train config records the base as an absolute path of the machine that wrote it; the policy
+            # config beside it records it relative to the save, which still holds when a run and its base
+            # move together (a committed run in another clone).
+            saved.policy.base_policy_path = moved_base
         changes = resume_config_changes(saved, self.cfg)
         if changes:
             raise ValueError(
