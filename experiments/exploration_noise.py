@@ -157,16 +157,15 @@ def main(argv: list[str] | None = None) -> None:
         if args.deterministic
         else [(float(s), d) for s in args.log_std.split(",") for d in dims]
     )
-    args.out.mkdir(parents=True, exist_ok=True)
+    from lerobot_korr.rl.evaluation import write_json_record
+
     for log_std, d in settings:
         path = record_path(args.out, log_std, d, args.seed, args.episodes)
         if path.exists():
             print(f"{path.relative_to(REPO) if path.is_relative_to(REPO) else path}: exists")
             continue
         rec = measure(args.base, log_std, d, args.seed, args.episodes, args.num_envs)
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(rec, indent=1) + "\n")
-        tmp.replace(path)
+        write_json_record(path, rec)
         keys = ("log_std", "dims", "seeds", "successes", "episodes", "wall_s")
         print(json.dumps({k: rec[k] for k in keys}))
 

@@ -49,14 +49,14 @@ class QuickstartConfig:
     train_config: str | None = None
     # Training budget in env steps, rounded up to whole iterations (num_envs x steps_per_iteration each).
     # 33,600 is 3 iterations of the train config: with the committed base and the evaluations below the
-    # whole job takes about 10 minutes on 2 cores (results/quickstart_fresh_clone_2core.txt).
+    # job took 6 minutes on 2 cores, 10 with the install (results/quickstart_fresh_clone_2core.txt).
     env_steps: int = 33_600
     # Evaluations during training, evenly spaced, the last after the final iteration; the best one's policy
     # is the refined policy. They use the train config's eval seeds, not `eval_seed`.
     train_evaluations: int = 1
     # Episodes of the base and of the refined policy, on seeds eval_seed .. eval_seed + eval_episodes - 1
     # (held out from training and from its evaluations), and of each training evaluation. Each evaluation
-    # of 16 costs about a minute and a half on 2 cores with the committed base; 16 episodes tell a
+    # of 16 took about a minute on 2 cores with the committed base; 16 episodes tell a
     # working pipeline from a broken one, not one policy from another (the 95 % interval of 1/16 is 1-28 %).
     eval_episodes: int = 16
     eval_seed: int = 2_000_000
