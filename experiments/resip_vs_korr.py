@@ -364,7 +364,12 @@ def main(argv: list[str] | None = None) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("stage", choices=["train", "evaluate", "report", "all", "status"])
-    parser.add_argument("--variants", default=",".join(VARIANTS))
+    parser.add_argument(
+        "--variants",
+        default=",".join(VARIANTS),
+        help="comma-separated. The base is evaluated and reported with any of them; `--variants=base` "
+        "names it alone (its evaluation needs no training, so it can run beside the variants' training)",
+    )
     defaults = Experiment()
     for name in ("base", "runs", "results", "policies"):
         parser.add_argument(f"--{name}", type=Path, default=getattr(defaults, name))
@@ -380,10 +385,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--env_flags", type=shlex.split, default=[], help="for every command, one string")
     parser.add_argument("--train_flags", type=shlex.split, default=[], help="for training, one string")
     args = parser.parse_args(argv)
-    variants = args.variants.split(",")
+    variants = [] if args.variants == "base" else args.variants.split(",")
     unknown = sorted(set(variants) - set(VARIANTS))
     if unknown:
-        parser.error(f"unknown variants {unknown}; valid: {', '.join(VARIANTS)}")
+        parser.error(f"unknown variants {unknown}; valid: {', '.join(VARIANTS)}, or base alone")
     exp = Experiment(**{k: v for k, v in vars(args).items() if k not in ("stage", "variants")})
     if args.stage == "status":
         status(exp, variants)

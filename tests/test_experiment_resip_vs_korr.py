@@ -87,3 +87,23 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
     shutil.rmtree(base)
     loaded = KORRPolicy.from_pretrained(moved / "policies" / "korr")
     assert loaded.config.dynamics == "koopman"
+
+
+def test_evaluate_base_alone_runs_only_the_base_commands(tmp_path, monkeypatch):
+    """`evaluate --variants=base` (run beside training) evaluates the base in the four settings and no
+    variant, even one whose best checkpoint exists; an unknown variant is refused by name."""
+    exp_mod = load_experiment("resip_vs_korr")
+    commands: list[list[str]] = []
+    monkeypatch.setattr(exp_mod, "_run", commands.append)
+    runs = tmp_path / "runs"
+    (runs / "resip" / "best" / "pretrained_model").mkdir(parents=True)
+    common = [f"--runs={runs}", f"--results={tmp_path / 'results'}", f"--base={tmp_path / 'base'}"]
+    exp_mod.main(["evaluate", "--variants=base", *common])
+    assert len(commands) == 4
+    assert all(f"--policy.path={tmp_path / 'base'}" in c for c in commands)
+    commands.clear()
+    exp_mod.main(["evaluate", "--variants=resip", *common])
+    best = runs / "resip" / "best" / "pretrained_model"
+    assert len(commands) == 8 and sum(f"--policy.path={best}" in c for c in commands) == 4
+    with pytest.raises(SystemExit):
+        exp_mod.main(["evaluate", "--variants=resip,kor", *common])

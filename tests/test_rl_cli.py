@@ -181,3 +181,29 @@ def test_env_and_base_feature_mismatch_is_refused_naming_both(tmp_path):
     assert out.returncode == 1
     assert "observation.environment_state" in out.stderr and "(42,)" in out.stderr and "(30,)" in out.stderr
     assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_sigterm_to_the_process_group_saves_and_stops_cleanly(tmp_path, base_dir):
+    """`kill -- -<pgid>` (how a background run is stopped, and what a session's end sends) reaches the
+    trainer and its env workers at once: the trainer still saves, closes its workers and exits 130."""
+    import psutil
+
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        _command(base_dir, run, "--num_iterations=200", "--save_freq=1", "--num_envs=4", "--num_workers=2"),
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    wait_for_checkpoint(run, [proc], timeout=180)
+    workers = psutil.Process(proc.pid).children(recursive=True)
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "Traceback" not in stderr and "Stop requested (SIGTERM)" in stderr
+    stopped_at = int(os.readlink(run / "checkpoints" / "last"))
+    assert 1 <= stopped_at < 200
+    _, alive = psutil.wait_procs(workers, timeout=10)
+    assert not alive, [p.cmdline() for p in alive]

@@ -15,6 +15,7 @@ episode's last observation and `info["final_info"]["is_success"]` its success (r
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
 import traceback
 from collections.abc import Callable, Sequence
@@ -82,7 +83,10 @@ def _dispatch(envs: _EnvSlice, cmd: str, payload: Any) -> Any:
 
 
 def _worker(conn, factories: Sequence[EnvFactory]) -> None:
-    # Ctrl-C reaches the whole process group; the parent decides how to stop (a trainer saves first).
+    # Ctrl-C, and the SIGTERM of `kill -- -<pgid>` or of a session's end, go to a whole process group.
+    # The worker leaves its parent's group so that the parent decides how to stop: a trainer finishes
+    # with a checkpoint, then closes its envs. A parent that dies closes the pipe, and the worker leaves.
+    os.setpgrp()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         envs = _EnvSlice(factories)
@@ -90,18 +94,23 @@ def _worker(conn, factories: Sequence[EnvFactory]) -> None:
         conn.send(("error", traceback.format_exc()))
         conn.close()
         return
-    conn.send(("ok", None))
-    while True:
-        cmd, payload = conn.recv()
-        if cmd == "close":
-            envs.close()
-            conn.send(("ok", None))
-            break
-        try:
-            conn.send(("ok", _dispatch(envs, cmd, payload)))
-        except Exception:  # noqa: BLE001 - the parent re-raises with the worker's traceback
-            conn.send(("error", traceback.format_exc()))
-    conn.close()
+    try:
+        conn.send(("ok", None))
+        while True:
+            cmd, payload = conn.recv()
+            if cmd == "close":
+                conn.send(("ok", None))
+                break
+            try:
+                reply = ("ok", _dispatch(envs, cmd, payload))
+            except Exception:  # noqa: BLE001 - the parent re-raises with the worker's traceback
+                reply = ("error", traceback.format_exc())
+            conn.send(reply)
+    except (EOFError, ConnectionError):
+        pass  # the parent is gone
+    finally:
+        envs.close()
+        conn.close()
 
 
 class BatchedVectorEnv(VectorEnv):
