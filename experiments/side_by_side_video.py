@@ -19,17 +19,32 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
-from lerobot_korr.envs.furniture_env import FurnitureEnv
+from lerobot_korr.envs.furniture_env import CONTROL_HZ, FurnitureEnv
 from lerobot_korr.rl.rollout import observation_to_batch, policy_step
 from lerobot_korr.scripts.evaluate import load_policy
 
 
 def episode_frames(
-    path: str, task: str, randomness: str, disturbance: bool, seed: int, size: int, every: int, camera: str
-) -> tuple[list[np.ndarray], bool]:
-    """Frames of one deterministic episode of the policy at `path` (every `every` steps) and its success."""
+    path: str,
+    task: str,
+    randomness: str,
+    disturbance: bool,
+    seed: int,
+    size: int,
+    every: int,
+    camera: str,
+    episode_length: int | None = None,
+) -> tuple[list[np.ndarray], bool, int]:
+    """Frames of one deterministic episode of the policy at `path` (every `every` steps), its success and
+    its length in steps."""
     policy = load_policy(path)
-    env = FurnitureEnv(task=task, randomness=randomness, disturbance=disturbance, render_quality="pretty")
+    env = FurnitureEnv(
+        task=task,
+        randomness=randomness,
+        disturbance=disturbance,
+        render_quality="pretty",
+        episode_length=episode_length,
+    )
     renderer = mujoco.Renderer(env.world.model, size, size)
     obs, _ = env.reset(seed=seed)
     policy.reset()
@@ -49,7 +64,7 @@ def episode_frames(
     frames.append(renderer.render().copy())
     renderer.close()
     env.close()
-    return frames, success
+    return frames, success, step + 1
 
 
 def _labelled(frame: np.ndarray, text: str) -> Image.Image:
@@ -60,7 +75,7 @@ def _labelled(frame: np.ndarray, text: str) -> Image.Image:
     return image
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -75,18 +90,27 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=200, help="pixels per side")
     parser.add_argument("--every", type=int, default=4, help="keep one frame every this many env steps")
     parser.add_argument("--camera", default="front")
+    parser.add_argument("--episode_length", type=int, default=None, help="default: the task's")
     parser.add_argument("--output", type=Path, default=Path("docs/base_vs_korr.gif"))
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.every < 1 or args.size < 16:
+        parser.error(f"--every must be >= 1 and --size >= 16, got {args.every} and {args.size}")
 
     sides = []
     for path, label in ((args.left, args.left_label), (args.right, args.right_label)):
-        frames, success = episode_frames(
-            path, args.task, args.randomness, args.disturbance, args.seed, args.size, args.every, args.camera
+        frames, success, steps = episode_frames(
+            path,
+            args.task,
+            args.randomness,
+            args.disturbance,
+            args.seed,
+            args.size,
+            args.every,
+            args.camera,
+            args.episode_length,
         )
         sides.append((frames, label, success))
-        print(
-            f"{label} ({path}): {'success' if success else 'failure'} after {len(frames) * args.every} steps"
-        )
+        print(f"{label} ({path}): {'success' if success else 'failure'} after {steps} steps")
     length = max(len(frames) for frames, _, _ in sides)
     combined = []
     for i in range(length):
@@ -102,10 +126,9 @@ def main() -> None:
             x += part.width
         combined.append(canvas.quantize(colors=128, method=Image.Quantize.MEDIANCUT))
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    # 10 Hz control: `every` steps per frame, played at 2x real time.
-    combined[0].save(
-        args.output, save_all=True, append_images=combined[1:], duration=int(50 * args.every), loop=0
-    )
+    # `every` control steps per frame, played at twice real time.
+    frame_ms = int(1000 * args.every / CONTROL_HZ / 2)
+    combined[0].save(args.output, save_all=True, append_images=combined[1:], duration=frame_ms, loop=0)
     print(f"wrote {args.output} ({length} frames, {args.output.stat().st_size / 1e6:.1f} MB)")
 
 
