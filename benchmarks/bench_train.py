@@ -81,7 +81,7 @@ def run_rank(args: argparse.Namespace) -> None:
     from lerobot_korr.rl.distributed import Distributed
     from lerobot_korr.rl.normalize import RewardNormalizer
     from lerobot_korr.rl.rollout import RolloutCollector
-    from lerobot_korr.rl.trainer import make_optimizers, ppo_update
+    from lerobot_korr.rl.update import make_optimizers, ppo_update
 
     dist = Distributed.from_environment(args.device, timeout_s=600)
     # Each rank gets its group of cores: for inference (the env workers wait meanwhile) and for stepping.
@@ -333,7 +333,7 @@ def main() -> None:
     from lerobot_korr.rl.config import KORRTrainConfig, PPOConfig
     from lerobot_korr.rl.normalize import RewardNormalizer
     from lerobot_korr.rl.rollout import RolloutCollector
-    from lerobot_korr.rl.trainer import make_optimizers, ppo_update
+    from lerobot_korr.rl.update import make_optimizers, ppo_update
 
     if args.torch_threads is not None:
         torch.set_num_threads(args.torch_threads)

@@ -55,7 +55,8 @@ def main() -> None:
     from lerobot_korr.rl.distributed import Distributed
     from lerobot_korr.rl.normalize import RewardNormalizer
     from lerobot_korr.rl.rollout import EpisodeStats
-    from lerobot_korr.rl.trainer import default_make_policy, make_optimizers, ppo_update
+    from lerobot_korr.rl.trainer import default_make_policy
+    from lerobot_korr.rl.update import make_optimizers, ppo_update
 
     torch.set_num_threads(1)
     dist = Distributed.from_environment("cpu", timeout_s=60)

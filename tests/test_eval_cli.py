@@ -46,7 +46,7 @@ def test_evaluates_a_plain_base_on_fixed_seeds(tmp_path: Path) -> None:
 
 
 def test_refuses_bad_policies_clearly(tmp_path: Path) -> None:
-    from lerobot_korr.rl.trainer import FeatureMismatchError
+    from lerobot_korr.rl.features import FeatureMismatchError
 
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="no config.json"):

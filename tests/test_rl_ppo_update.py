@@ -15,7 +15,7 @@ from torch import nn
 
 from lerobot_korr.rl.buffer import RolloutBuffer
 from lerobot_korr.rl.config import PPOConfig
-from lerobot_korr.rl.trainer import make_optimizers, ppo_update
+from lerobot_korr.rl.update import make_optimizers, ppo_update
 
 
 class LinearStub(nn.Module):

@@ -16,8 +16,9 @@ from safetensors.torch import load_file
 
 from lerobot_korr.rl import trainer as trainer_mod
 from lerobot_korr.rl.checkpoint import CheckpointError, last_checkpoint, load_training_state
+from lerobot_korr.rl.features import FeatureMismatchError
 from lerobot_korr.rl.rollout import NonFiniteError
-from lerobot_korr.rl.trainer import FeatureMismatchError, train
+from lerobot_korr.rl.trainer import train
 
 
 @pytest.fixture(scope="module")

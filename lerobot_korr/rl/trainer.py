@@ -1,5 +1,5 @@
-"""The training loop of Algorithm 1: rollouts with the frozen base and the residual, GAE, then PPO with the
-Koopman loss on the same minibatches; evaluation, checkpoints, metrics, resume, Ctrl-C, Hub push."""
+"""The training loop of Algorithm 1: rollouts with the frozen base and the residual, GAE, then the PPO and
+Koopman update of `update.py`; evaluation, checkpoints, metrics, resume, Ctrl-C, Hub push."""
 
 from __future__ import annotations
 
@@ -7,16 +7,13 @@ import contextlib
 import json
 import logging
 import math
-import signal
-import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
 from tqdm import tqdm
 
 from lerobot_korr.rl.buffer import RolloutBuffer
@@ -44,17 +41,11 @@ from lerobot_korr.rl.config import (
     replace_env,
     resume_config_changes,
 )
-from lerobot_korr.rl.distributed import SINGLE_PROCESS, Distributed
+from lerobot_korr.rl.distributed import Distributed
+from lerobot_korr.rl.features import base_features, check_env_spaces, check_features, feature_shape
 from lerobot_korr.rl.memory import resident_memory_mb
 from lerobot_korr.rl.metrics import CURVE_PNG, MetricsWriter, WandBRun, plot_training_curve
 from lerobot_korr.rl.normalize import RewardNormalizer
-from lerobot_korr.rl.ppo import (
-    explained_variance,
-    moments,
-    normalize_advantages,
-    ppo_losses,
-    warmup_cosine_factor,
-)
 from lerobot_korr.rl.rollout import (
     EpisodeStats,
     NonFiniteError,
@@ -62,6 +53,8 @@ from lerobot_korr.rl.rollout import (
     RolloutInterrupted,
     evaluate,
 )
+from lerobot_korr.rl.stop import StopFlag
+from lerobot_korr.rl.update import make_optimizers, ppo_update, set_learning_rates
 
 logger = logging.getLogger(__name__)
 
@@ -80,10 +73,6 @@ def base_beside_save(save_dir: Path) -> str | None:
         return None
     candidate = (save_dir / reference).resolve()
     return str(candidate) if candidate.is_dir() else None
-
-
-class FeatureMismatchError(ValueError):
-    """The env's observation/action features differ from the base policy's."""
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -123,280 +112,6 @@ def save_policy_dir(policy: Any, directory: Path, cfg: KORRTrainConfig) -> None:
         for pipeline in processors():
             pipeline.save_pretrained(directory)
     cfg.save(directory / TRAIN_CONFIG_NAME)
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Feature checks: refuse before rolling out.
-
-
-def _shape(feature: Any) -> tuple[int, ...]:
-    shape = feature["shape"] if isinstance(feature, dict) else feature.shape
-    return tuple(int(s) for s in shape)
-
-
-def base_features(policy: Any) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(input, output) features of the base policy the residual refines."""
-    base_cfg = getattr(policy, "base_config", None) or getattr(getattr(policy, "base", None), "config", None)
-    for cfg in (base_cfg, getattr(policy, "config", None)):
-        if cfg is not None and getattr(cfg, "input_features", None) and getattr(cfg, "output_features", None):
-            return dict(cfg.input_features), dict(cfg.output_features)
-    raise ValueError("cannot find the base policy's input/output features on the policy")
-
-
-def check_features(env_features: dict[str, Any], policy: Any) -> None:
-    """Every base input (non-image) and the action must exist in the env with the same shape."""
-    inputs, outputs = base_features(policy)
-    problems = []
-    for key, feature in {**inputs, **outputs}.items():
-        if key not in env_features:
-            problems.append(
-                f"the base policy needs '{key}' {_shape(feature)}, which the env does not provide"
-            )
-        elif _shape(env_features[key]) != _shape(feature):
-            kind = "action" if key in outputs else "observation"
-            problems.append(
-                f"env {kind} feature '{key}' has shape {_shape(env_features[key])} but the base policy's has "
-                f"shape {_shape(feature)}"
-            )
-    if problems:
-        raise FeatureMismatchError("Env and base policy features differ: " + "; ".join(problems))
-
-
-def check_env_spaces(vec_env: Any, obs: dict[str, Any], policy: Any) -> None:
-    """The same check on what the built env actually returns (its spaces may not match its config)."""
-    from lerobot_korr.rl.rollout import observation_to_batch
-
-    batch = observation_to_batch(obs, "cpu")
-    actual: dict[str, Any] = {key: {"shape": tuple(v.shape[1:])} for key, v in batch.items()}
-    action_space = getattr(vec_env, "single_action_space", None)
-    if action_space is not None and getattr(action_space, "shape", None) is not None:
-        actual["action"] = {"shape": tuple(action_space.shape)}
-    check_features(actual, policy)
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Optimizers.
-
-
-def _unique(params: Iterable[nn.Parameter], exclude: set[int] | None = None) -> list[nn.Parameter]:
-    seen = set(exclude or ())
-    out = []
-    for p in params:
-        if p.requires_grad and id(p) not in seen:
-            seen.add(id(p))
-            out.append(p)
-    return out
-
-
-def parameter_groups(policy: Any) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
-    """(actor + dynamics, critic) parameters, disjoint. The dynamics model trains with the actor: its
-    Koopman loss and (unless `detach_dynamics_from_rl`) the actor's RL gradients both reach it."""
-    actor = _unique([*policy.actor_parameters(), *policy.dynamics_parameters()])
-    critic = _unique(policy.critic_parameters(), exclude={id(p) for p in actor})
-    if not actor or not critic:
-        raise ValueError("the policy has no trainable actor or critic parameters")
-    return actor, critic
-
-
-@dataclass
-class Optimizers:
-    actor: torch.optim.Optimizer
-    critic: torch.optim.Optimizer
-    actor_params: list[nn.Parameter]
-    critic_params: list[nn.Parameter]
-
-
-def make_optimizers(policy: Any, cfg: KORRTrainConfig) -> Optimizers:
-    actor_params, critic_params = parameter_groups(policy)
-    ppo = cfg.ppo
-    return Optimizers(
-        actor=torch.optim.AdamW(actor_params, lr=ppo.lr_actor, weight_decay=ppo.weight_decay, eps=1e-5),
-        critic=torch.optim.AdamW(critic_params, lr=ppo.lr_critic, weight_decay=ppo.weight_decay, eps=1e-5),
-        actor_params=actor_params,
-        critic_params=critic_params,
-    )
-
-
-def set_learning_rates(opt: Optimizers, cfg: KORRTrainConfig, iteration: int) -> tuple[float, float]:
-    """Warm-up + cosine, a pure function of the iteration (so nothing extra to checkpoint)."""
-    ppo = cfg.ppo
-    lr_actor = ppo.lr_actor * warmup_cosine_factor(
-        iteration, ppo.warmup_iterations_actor, cfg.num_iterations, ppo.min_lr_ratio
-    )
-    lr_critic = ppo.lr_critic * warmup_cosine_factor(
-        iteration, ppo.warmup_iterations_critic, cfg.num_iterations, ppo.min_lr_ratio
-    )
-    for group in opt.actor.param_groups:
-        group["lr"] = lr_actor
-    for group in opt.critic.param_groups:
-        group["lr"] = lr_critic
-    return lr_actor, lr_critic
-
-
-# ----------------------------------------------------------------------------------------------------------
-# The PPO update.
-
-
-def ppo_update(
-    policy: Any,
-    buffer: RolloutBuffer,
-    opt: Optimizers,
-    cfg: KORRTrainConfig,
-    generator: torch.Generator,
-    train_actor: bool = True,
-    dist: Distributed = SINGLE_PROCESS,
-) -> dict[str, float]:
-    """`update_epochs` passes of minibatch PPO + dynamics loss over the buffer; early stop at `target_kl`.
-
-    Over several processes each rank holds its envs' rows of every minibatch. It computes its share of each
-    of the minibatch's means (the mean over its rows, weighted by its part of the rows); the shares and
-    their gradients are summed over the ranks, and every rank takes the same step. That is the update of
-    one process holding every env, minibatch for minibatch; in one process the shares are the means.
-    """
-    ppo = cfg.ppo
-    params = [*opt.actor_params, *opt.critic_params]
-    sums: dict[str, float] = {}
-    count = 0
-    epochs_done = 0
-    policy.train()
-    for epoch in range(ppo.update_epochs):
-        epoch_kl = []
-        for minibatch_index, mb in enumerate(buffer.minibatches(ppo.num_minibatches, generator)):
-            # The whole minibatch's advantage statistics and number of within-episode transitions.
-            summed = dist.all_sum(torch.cat([moments(mb.advantages), mb.dynamics_mask.double().sum()[None]]))
-            rows_share = mb.size / mb.global_size
-            local_masked = float(mb.dynamics_mask.sum())
-            # The dynamics loss is a mean over the masked rows (0 where a rank has none of them).
-            masked_share = max(local_masked, 1.0) / max(float(summed[3]), 1.0)
-
-            opt.actor.zero_grad(set_to_none=True)
-            opt.critic.zero_grad(set_to_none=True)
-            shares = torch.zeros(7, device=mb.advantages.device)
-            if mb.size:  # a rank may hold none of a small minibatch's rows
-                # Re-score the stored residual sample under the current actor, on the same (x, a_base).
-                out = policy.get_action_and_value(mb.x, mb.a_base, residual=mb.residual)
-                advantages = mb.advantages
-                if ppo.norm_adv:
-                    advantages = normalize_advantages(advantages, summed_moments=summed[:3])
-
-                # The Koopman (or MLP) prediction loss on the same minibatch, on within-episode transitions
-                # only. With weight 0 it is only logged, so no (zero) gradient reaches the dynamics.
-                with torch.set_grad_enabled(ppo.dynamics_coef > 0):
-                    dynamics_loss = policy.dynamics_loss(mb.x, mb.a_exe, mb.x_next, mask=mb.dynamics_mask)
-
-                terms = ppo_losses(
-                    out.log_prob,
-                    mb.log_prob,
-                    advantages,
-                    out.value,
-                    mb.returns,
-                    out.entropy,
-                    clip_coef=ppo.clip_coef,
-                    vf_coef=ppo.vf_coef,
-                    ent_coef=ppo.ent_coef,
-                    old_value=mb.value,
-                    clip_vloss=ppo.clip_vloss,
-                )
-                loss = rows_share * terms.total
-                if ppo.dynamics_coef > 0:
-                    loss = loss + ppo.dynamics_coef * masked_share * dynamics_loss
-                loss.backward()
-                shares = torch.stack(
-                    [
-                        rows_share * terms.policy_loss,
-                        rows_share * terms.value_loss,
-                        rows_share * terms.entropy,
-                        masked_share * dynamics_loss,
-                        loss,
-                        rows_share * terms.approx_kl,
-                        rows_share * terms.clip_fraction,
-                    ]
-                ).detach()
-            policy_loss, value_loss, entropy, dynamics, total, approx_kl, clip_fraction = dist.sum_gradients(
-                params, shares
-            ).tolist()
-            if not math.isfinite(total):
-                parts = {"policy": policy_loss, "value": value_loss, "entropy": entropy, "dynamics": dynamics}
-                raise NonFiniteError(
-                    f"non-finite loss in epoch {epoch}, minibatch {minibatch_index}: {parts}"
-                )
-
-            # Clip each group on its own: the critic's large early value gradients must not shrink the
-            # actor's step.
-            actor_grad_norm = nn.utils.clip_grad_norm_(opt.actor_params, ppo.max_grad_norm)
-            critic_grad_norm = nn.utils.clip_grad_norm_(opt.critic_params, ppo.max_grad_norm)
-            if train_actor:
-                opt.actor.step()
-            opt.critic.step()
-
-            values = {
-                "loss/policy": policy_loss,
-                "loss/value": value_loss,
-                "loss/entropy": entropy,
-                "loss/dynamics": dynamics,
-                "loss/total": total,
-                "ppo/approx_kl": approx_kl,
-                "ppo/clip_fraction": clip_fraction,
-                "grad_norm/actor": float(actor_grad_norm),
-                "grad_norm/critic": float(critic_grad_norm),
-            }
-            for k, v in values.items():
-                sums[k] = sums.get(k, 0.0) + v
-            count += 1
-            epoch_kl.append(approx_kl)
-        epochs_done = epoch + 1
-        # Early stop once the policy has moved too far from the one that collected the data. The KL is the
-        # global one, so every rank leaves the loop at the same epoch.
-        if ppo.target_kl is not None and sum(epoch_kl) / len(epoch_kl) > ppo.target_kl:
-            break
-    policy.eval()
-    stats = {k: v / max(count, 1) for k, v in sums.items()}
-    stats["ppo/epochs"] = epochs_done
-    stats["ppo/explained_variance"] = explained_variance(
-        buffer.value.flatten(), buffer.returns.flatten(), dist.all_sum
-    )
-    return stats
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Ctrl-C.
-
-
-class StopFlag:
-    """Set by the first SIGINT/SIGTERM: the loop saves a checkpoint and exits. A second one aborts at once,
-    unless it comes within a second of the first: under torchrun, a Ctrl-C reaches each trainer process
-    from the terminal and again from the launcher, which forwards it."""
-
-    REPEAT_WINDOW_S = 1.0
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._requested_at = 0.0
-        self._previous: dict[int, Any] = {}
-
-    def __call__(self) -> bool:
-        return self.requested
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.requested:
-            if time.monotonic() - self._requested_at < self.REPEAT_WINDOW_S:
-                return
-            raise KeyboardInterrupt
-        self.requested, self._requested_at = True, time.monotonic()
-        logger.warning("Stop requested (%s): saving a checkpoint and exiting.", signal.Signals(signum).name)
-
-    @contextlib.contextmanager
-    def installed(self) -> Iterator[StopFlag]:
-        if threading.current_thread() is not threading.main_thread():
-            yield self
-            return
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            self._previous[sig] = signal.signal(sig, self._handle)
-        try:
-            yield self
-        finally:
-            for sig, handler in self._previous.items():
-                signal.signal(sig, handler)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -816,7 +531,7 @@ class Trainer:
 
         with torch.no_grad():
             x = self.policy.state_vector(observation_to_batch(self.collector.obs, self.device))
-        action_dim = _shape(base_features(self.policy)[1]["action"])[-1]
+        action_dim = feature_shape(base_features(self.policy)[1]["action"])[-1]
         return int(x.shape[-1]), int(action_dim)
 
     def _stop_requested(self) -> bool:

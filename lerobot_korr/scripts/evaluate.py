@@ -71,8 +71,8 @@ def load_policy(path: str, device: str = "cpu") -> Any:
 def run_episodes(policy: Any, env_cfg: FurnitureEnvConfig, cfg: EvalConfig) -> dict[str, Any]:
     """Every episode's outcome on seeds seed..seed+n-1: the trainer's evaluation loop, with a progress bar."""
     from lerobot_korr.envs import make_vector_env
+    from lerobot_korr.rl.features import check_env_spaces
     from lerobot_korr.rl.rollout import evaluate
-    from lerobot_korr.rl.trainer import check_env_spaces
 
     num_envs = min(cfg.num_envs, cfg.n_episodes)
     vec_env = make_vector_env(env_cfg, num_envs=num_envs, num_workers=min(cfg.num_workers, num_envs))

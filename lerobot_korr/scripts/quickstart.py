@@ -288,8 +288,8 @@ def main() -> int:
     from lerobot.utils.utils import init_logging
 
     from lerobot_korr.rl.checkpoint import CheckpointError
+    from lerobot_korr.rl.features import FeatureMismatchError
     from lerobot_korr.rl.rollout import NonFiniteError
-    from lerobot_korr.rl.trainer import FeatureMismatchError
 
     init_logging()
     os.environ.setdefault("MUJOCO_GL", "egl")

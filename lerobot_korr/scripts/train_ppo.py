@@ -36,8 +36,9 @@ import lerobot_korr  # noqa: F401  (registers the `korr` policy and the `furnitu
 from lerobot_korr.rl.checkpoint import CheckpointError
 from lerobot_korr.rl.config import KORRTrainConfig
 from lerobot_korr.rl.distributed import RankFailure
+from lerobot_korr.rl.features import FeatureMismatchError
 from lerobot_korr.rl.rollout import NonFiniteError
-from lerobot_korr.rl.trainer import FeatureMismatchError, TrainResult, train
+from lerobot_korr.rl.trainer import TrainResult, train
 
 EXIT_INTERRUPTED = 130
 
