@@ -278,7 +278,7 @@ def test_detach_switch_stops_rl_gradients_reaching_the_dynamics(tmp_path, base_d
     assert any(not torch.equal(attached[k], start[k]) for k in dyn_keys)
 
 
-@pytest.mark.parametrize("dynamics", ["none", "mlp"])
+@pytest.mark.parametrize("dynamics", ["none", "mlp", "koopman"])
 def test_other_variants_train(tmp_path, base_dir, dynamics):
     cfg = train_config(tmp_path, base_dir, num_iterations=1, policy={"dynamics": dynamics})
     result = train(cfg, make_env=make_point_env)
@@ -288,6 +288,11 @@ def test_other_variants_train(tmp_path, base_dir, dynamics):
         assert rows[-1]["loss/dynamics"] == 0.0
     else:
         assert rows[-1]["loss/dynamics"] > 0.0
+    # Only a Koopman model has an A whose spectral radius is logged; the CSV carries the column.
+    radius = rows[-1].get("dynamics/spectral_radius_a")
+    assert (radius is not None and radius > 0) == (dynamics == "koopman")
+    header = (tmp_path / "run" / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert "dynamics/spectral_radius_a" in header
 
 
 def test_evaluation_with_disturbances_and_separate_eval_envs(tmp_path, base_dir):

@@ -30,6 +30,7 @@ CSV_COLUMNS = (
     "loss/value",
     "loss/entropy",
     "loss/dynamics",
+    "dynamics/spectral_radius_a",
     "ppo/approx_kl",
     "ppo/clip_fraction",
     "ppo/explained_variance",

@@ -198,4 +198,9 @@ def ppo_update(
     stats["ppo/explained_variance"] = explained_variance(
         buffer.value.flatten(), buffer.returns.flatten(), dist.all_sum
     )
+    # A free Koopman A is unconstrained: its spectral radius says whether the latent rollout z' = A z + B a
+    # can blow up over several steps (the stable parameterization keeps it <= 1).
+    operator = getattr(getattr(policy, "dynamics", None), "operator", None)
+    if operator is not None:
+        stats["dynamics/spectral_radius_a"] = operator.spectral_radius()
     return stats
