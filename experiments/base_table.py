@@ -14,7 +14,6 @@ and refuses to add chunks of a changed policy to them.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import subprocess
 import sys
@@ -43,16 +42,10 @@ FINGERPRINT = "policy_fingerprint.json"
 
 
 def fingerprint(policy: str) -> str:
-    """sha256 of a local policy's config.json and model.safetensors: what its chunks measured."""
-    folder = Path(policy) if Path(policy).is_absolute() else REPO / policy
-    digest = hashlib.sha256()
-    for name in ("config.json", "model.safetensors"):
-        path = folder / name
-        if not path.is_file():
-            raise FileNotFoundError(f"{path} is missing: base_table evaluates a local policy folder")
-        digest.update(name.encode())
-        digest.update(path.read_bytes())
-    return digest.hexdigest()
+    """What the chunks measured: the fingerprint of a local policy folder (relative to the repository)."""
+    from lerobot_korr.rl.evaluation import policy_fingerprint
+
+    return policy_fingerprint(Path(policy) if Path(policy).is_absolute() else REPO / policy)
 
 
 def check_fingerprint(policy: str, out: Path) -> None:

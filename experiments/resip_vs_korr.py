@@ -10,8 +10,9 @@ spans sessions:
 `train` runs `lerobot-korr-train` with one config file for every variant (configs/train/
 korr_one_leg_low.yaml; only `policy.dynamics` / `policy.koopman_operator` differ), so the budget, seeds
 and PPO settings are the same. A finished run is skipped; an interrupted one continues from its last
-checkpoint. `evaluate` writes one `lerobot-korr-eval` record per policy and setting and skips records
-that exist. `status` prints where each run and record stands.
+checkpoint. `evaluate` runs `lerobot-korr-eval` on chunks of `--chunk` episodes (an interrupted
+evaluation loses at most one chunk), skips chunks that exist, refuses to pool chunks of a policy that
+changed, and pools a setting's chunks into one record. `status` prints where each run and record stands.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ class Experiment:
     num_envs: int = 16
     steps_per_iteration: int = 700  # one whole one_leg episode per env per iteration
     n_episodes: int = 200  # per policy and evaluation setting
+    chunk: int = 40  # episodes per evaluation record: an interrupted evaluation loses at most one chunk
     prediction_episodes: int = 10
     horizon: int = 20
     # Extra flags: `env_flags` for every train, eval and prediction command (e.g. the test's shorter
@@ -160,36 +162,74 @@ def record_path(exp: Experiment, name: str, randomness: str, disturbed: bool) ->
     return exp.results / "eval" / f"{name}_{randomness}_{'w' if disturbed else 'wo'}.json"
 
 
+def chunk_path(exp: Experiment, name: str, randomness: str, disturbed: bool, start: int) -> Path:
+    return exp.results / "eval" / "chunks" / f"{name}_{randomness}_{'w' if disturbed else 'wo'}_{start}.json"
+
+
 def policies_to_evaluate(exp: Experiment, variants: list[str]) -> dict[str, Path]:
+    """The base and the best policy of each variant whose training is done (a best found halfway may
+    still change)."""
     found = {"base": exp.base}
     for variant in variants:
-        if best_policy(exp, variant).exists():
+        done = trained_iterations(exp, variant)
+        if done >= iterations_for(exp) and best_policy(exp, variant).exists():
             found[variant] = best_policy(exp, variant)
         else:
-            print(f"{variant}: no best policy yet in {best_policy(exp, variant).parent}; not evaluated")
+            total = iterations_for(exp)
+            print(f"{variant}: {done}/{total} iterations; its best policy is evaluated when training ends")
     return found
 
 
+def check_fingerprint(exp: Experiment, name: str, policy: Path) -> str:
+    """The chunks of `name` measure one policy: its fingerprint is recorded beside them at the first chunk,
+    and a changed policy is refused (its chunks would be pooled with the old one's)."""
+    from lerobot_korr.rl.evaluation import policy_fingerprint, write_json_record
+
+    path = exp.results / "eval" / "chunks" / f"{name}.fingerprint.json"
+    now = policy_fingerprint(policy)
+    if not path.exists():
+        write_json_record(path, {"policy": shown(policy), "sha256": now})
+    elif (saved := json.loads(path.read_text()))["sha256"] != now:
+        raise SystemExit(
+            f"{shown(policy)} is not the policy whose chunks are in {shown(path.parent)} (sha256 "
+            f"{now[:12]}, recorded {saved['sha256'][:12]}). Move the {name}_* chunks and {path.name} away "
+            "before evaluating the new one."
+        )
+    return now
+
+
 def evaluate(exp: Experiment, variants: list[str]) -> None:
+    """Each policy in the four settings, chunk by chunk; a setting's record pools its chunks."""
+    from lerobot_korr.rl.evaluation import pooled_record, write_json_record
+
     for name, policy in policies_to_evaluate(exp, variants).items():
         for randomness, disturbed in SETTINGS:
             out = record_path(exp, name, randomness, disturbed)
             if out.exists() and json.loads(out.read_text())["episodes"] == exp.n_episodes:
                 continue
-            _run(
-                [
-                    str(BIN / "lerobot-korr-eval"),
-                    f"--policy.path={shown(policy)}",
-                    "--env.task=one_leg",
-                    f"--env.randomness={randomness}",
-                    f"--env.disturbance={'true' if disturbed else 'false'}",
-                    f"--seed={EVAL_SEED}",
-                    f"--n_episodes={exp.n_episodes}",
-                    "--torch_num_threads=1",
-                    *exp.env_flags,
-                    f"--output={shown(out)}",
-                ]
-            )
+            sha256 = check_fingerprint(exp, name, policy)
+            chunks = []
+            for start in range(EVAL_SEED, EVAL_SEED + exp.n_episodes, exp.chunk):
+                chunks.append(chunk_path(exp, name, randomness, disturbed, start))
+                if chunks[-1].exists():
+                    continue
+                _run(
+                    [
+                        str(BIN / "lerobot-korr-eval"),
+                        f"--policy.path={shown(policy)}",
+                        "--env.task=one_leg",
+                        f"--env.randomness={randomness}",
+                        f"--env.disturbance={'true' if disturbed else 'false'}",
+                        f"--seed={start}",
+                        f"--n_episodes={min(exp.chunk, EVAL_SEED + exp.n_episodes - start)}",
+                        "--torch_num_threads=1",
+                        *exp.env_flags,
+                        f"--output={shown(chunks[-1])}",
+                    ]
+                )
+            if all(chunk.exists() for chunk in chunks):
+                pooled = pooled_record([json.loads(chunk.read_text()) for chunk in chunks])
+                write_json_record(out, {**pooled, "policy_sha256": sha256})
 
 
 def _cell(record: dict[str, Any] | None) -> str:
@@ -355,7 +395,12 @@ def status(exp: Experiment, variants: list[str]) -> None:
     for name in ["base", *variants]:
         for r, d in SETTINGS:
             p = record_path(exp, name, r, d)
-            state = f"{json.loads(p.read_text())['episodes']} episodes" if p.exists() else "missing"
+            if p.exists():
+                state = f"{json.loads(p.read_text())['episodes']} episodes"
+            else:
+                done = list((p.parent / "chunks").glob(f"{p.stem}_*.json"))
+                episodes = sum(json.loads(c.read_text())["episodes"] for c in done)
+                state = f"missing ({episodes} of {exp.n_episodes} episodes in chunks)" if done else "missing"
             print(f"  eval {name} {r} {'w/' if d else 'w/o'}: {state}")
 
 
@@ -378,6 +423,7 @@ def main(argv: list[str] | None = None) -> None:
         "num_envs",
         "steps_per_iteration",
         "n_episodes",
+        "chunk",
         "prediction_episodes",
         "horizon",
     ):

@@ -9,7 +9,7 @@ import pytest
 from policy_fixtures import make_diffusion_base
 
 from lerobot_korr.envs.configs import FurnitureEnvConfig
-from lerobot_korr.rl.evaluation import wilson_interval
+from lerobot_korr.rl.evaluation import git_revision, policy_fingerprint, pooled_record, wilson_interval
 from lerobot_korr.scripts.evaluate import EvalConfig, PolicyRef, evaluate_policy, load_policy
 
 
@@ -22,6 +22,71 @@ def test_wilson_interval_matches_worked_values() -> None:
         wilson_interval(0, 0)
     with pytest.raises(ValueError, match="within 0..3"):
         wilson_interval(4, 3)
+
+
+def _record(seed: int, outcomes: list[bool], randomness: str = "low") -> dict:
+    return {
+        "policy": "p",
+        "task": "one_leg",
+        "randomness": randomness,
+        "disturbance": False,
+        "successes": sum(outcomes),
+        "episodes": len(outcomes),
+        "seeds": [seed, seed + len(outcomes) - 1],
+        "env_steps": 5 * len(outcomes),
+        "wall_s": 2.0,
+        "command": f"eval --seed={seed}",
+        "git_revision": f"rev{seed}",
+        "machine": {"cpu": "x"},
+        "episode_success": outcomes,
+        "episode_length": [5] * len(outcomes),
+        "episode_return": [1.0 * o for o in outcomes],
+    }
+
+
+def test_pooled_record_joins_consecutive_chunks_and_refuses_others() -> None:
+    pooled = pooled_record([_record(13, [False, True]), _record(10, [True, False, False])])
+    assert (pooled["successes"], pooled["episodes"], pooled["seeds"]) == (2, 5, [10, 14])
+    assert pooled["ci95"] == list(wilson_interval(2, 5))
+    assert pooled["episode_success"] == [True, False, False, False, True]
+    assert pooled["commands"] == ["eval --seed=10", "eval --seed=13"] and pooled["wall_s"] == 4.0
+    with pytest.raises(ValueError, match="consecutive seeds"):
+        pooled_record([_record(10, [True]), _record(12, [True])])
+    with pytest.raises(ValueError, match="differ in randomness"):
+        pooled_record([_record(10, [True]), _record(11, [True], randomness="med")])
+
+
+def test_policy_fingerprint_changes_with_the_weights(tmp_path: Path) -> None:
+    (tmp_path / "config.json").write_text("{}")
+    (tmp_path / "model.safetensors").write_bytes(b"a")
+    first = policy_fingerprint(tmp_path)
+    assert policy_fingerprint(tmp_path) == first
+    (tmp_path / "model.safetensors").write_bytes(b"b")
+    assert policy_fingerprint(tmp_path) != first
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        policy_fingerprint(tmp_path / "missing")
+
+
+def test_git_revision_is_dirty_for_code_not_for_run_outputs(tmp_path: Path) -> None:
+    import subprocess
+
+    def git(*args: str) -> None:
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+
+    git("init", "-q")
+    for name in ("code.py", "runs/r/metrics.jsonl", "results/x.json"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text("1")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    clean = git_revision(tmp_path / "runs")
+    assert clean and not clean.endswith("+dirty")
+    (tmp_path / "runs" / "r" / "metrics.jsonl").write_text("2")  # a run growing, committed as it goes
+    (tmp_path / "results" / "x.json").write_text("2")
+    assert git_revision(tmp_path) == clean
+    (tmp_path / "code.py").write_text("2")
+    assert git_revision(tmp_path / "runs") == clean + "+dirty"
+    assert git_revision(tmp_path.parent / "not-a-repo-here") == "unknown"
 
 
 def test_evaluates_a_plain_base_on_fixed_seeds(tmp_path: Path) -> None:

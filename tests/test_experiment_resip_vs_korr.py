@@ -49,6 +49,7 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
         "--num_envs=2",
         "--steps_per_iteration=10",
         "--n_episodes=2",
+        "--chunk=1",
         "--prediction_episodes=2",
         "--horizon=3",
         "--env_flags=--env.episode_length=12 --num_workers=0",
@@ -89,21 +90,94 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
     assert loaded.config.dynamics == "koopman"
 
 
-def test_evaluate_base_alone_runs_only_the_base_commands(tmp_path, monkeypatch):
-    """`evaluate --variants=base` (run beside training) evaluates the base in the four settings and no
-    variant, even one whose best checkpoint exists; an unknown variant is refused by name."""
+def _policy_folder(path: Path, weights: bytes = b"w") -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "config.json").write_text("{}")
+    (path / "model.safetensors").write_bytes(weights)
+    return path
+
+
+def _fake_eval(commands: list[list[str]]):
+    """Stands in for `lerobot-korr-eval`: records the command and writes a chunk record (success on even
+    seeds) where it was asked to."""
+
+    def run(command: list[str]) -> None:
+        commands.append(command)
+        flags = dict(arg[2:].split("=", 1) for arg in command[1:])
+        seed, n = int(flags["seed"]), int(flags["n_episodes"])
+        success = [s % 2 == 0 for s in range(seed, seed + n)]
+        record = {
+            "policy": flags["policy.path"],
+            "task": "one_leg",
+            "randomness": flags["env.randomness"],
+            "disturbance": flags["env.disturbance"] == "true",
+            "successes": sum(success),
+            "episodes": n,
+            "seeds": [seed, seed + n - 1],
+            "env_steps": 7 * n,
+            "wall_s": 1.0,
+            "command": " ".join(command),
+            "git_revision": "abc",
+            "machine": {"cpu": "test"},
+            "episode_success": success,
+            "episode_length": [7] * n,
+            "episode_return": [float(s) for s in success],
+        }
+        Path(flags["output"]).parent.mkdir(parents=True, exist_ok=True)
+        Path(flags["output"]).write_text(json.dumps(record))
+
+    return run
+
+
+def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, monkeypatch):
+    """`evaluate --variants=base` (run beside training) evaluates the base alone; a variant is evaluated once
+    its training is done. Each setting runs in chunks that an interrupted evaluation keeps, pooled into one
+    record; chunks of a policy that changed meanwhile are refused. An unknown variant is refused by name."""
     exp_mod = load_experiment("resip_vs_korr")
     commands: list[list[str]] = []
-    monkeypatch.setattr(exp_mod, "_run", commands.append)
-    runs = tmp_path / "runs"
-    (runs / "resip" / "best" / "pretrained_model").mkdir(parents=True)
-    common = [f"--runs={runs}", f"--results={tmp_path / 'results'}", f"--base={tmp_path / 'base'}"]
+    monkeypatch.setattr(exp_mod, "_run", _fake_eval(commands))
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    base = _policy_folder(tmp_path / "base")
+    best = _policy_folder(runs / "resip" / "best" / "pretrained_model")
+    (runs / "resip" / "checkpoints" / "000089").mkdir(parents=True)
+    (runs / "resip" / "checkpoints" / "last").symlink_to("000089")
+    common = [f"--runs={runs}", f"--results={results}", f"--base={base}", "--n_episodes=10", "--chunk=4"]
+
     exp_mod.main(["evaluate", "--variants=base", *common])
-    assert len(commands) == 4
-    assert all(f"--policy.path={tmp_path / 'base'}" in c for c in commands)
+    assert len(commands) == 4 * 3  # 4 settings x chunks of 4, 4 and 2 episodes
+    assert all(f"--policy.path={base}" in c for c in commands)
+    record = json.loads((results / "eval" / "base_med_w.json").read_text())
+    assert (record["episodes"], record["successes"], record["seeds"]) == (10, 5, [500000, 500009])
+    assert record["episode_success"] == [s % 2 == 0 for s in range(500000, 500010)]
+    assert len(record["commands"]) == 3 and record["disturbance"] is True
+
     commands.clear()
     exp_mod.main(["evaluate", "--variants=resip", *common])
-    best = runs / "resip" / "best" / "pretrained_model"
-    assert len(commands) == 8 and sum(f"--policy.path={best}" in c for c in commands) == 4
+    assert commands == []  # 89 of 90 iterations: not evaluated yet
+    (runs / "resip" / "checkpoints" / "last").unlink()
+    (runs / "resip" / "checkpoints" / "000090").mkdir()
+    (runs / "resip" / "checkpoints" / "last").symlink_to("000090")
+    # Interrupted after one chunk of resip's first setting: rerun, it continues from the second chunk.
+    original = exp_mod._run
+
+    def stop_after_first(command):
+        original(command)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(exp_mod, "_run", stop_after_first)
+    with pytest.raises(KeyboardInterrupt):
+        exp_mod.main(["evaluate", "--variants=resip", *common])
+    monkeypatch.setattr(exp_mod, "_run", original)
+    commands.clear()
+    exp_mod.main(["evaluate", "--variants=resip", *common])
+    assert len(commands) == 4 * 3 - 1 and all(f"--policy.path={best}" in c for c in commands)
+    assert "--seed=500004" in commands[0]
+
+    # A retrained best with a chunk left to do is refused: its chunks would pool with the old one's.
+    (results / "eval" / "resip_low_wo.json").unlink()
+    (results / "eval" / "chunks" / "resip_low_wo_500008.json").unlink()
+    _policy_folder(best, weights=b"other")
+    with pytest.raises(SystemExit, match="not the policy whose chunks"):
+        exp_mod.main(["evaluate", "--variants=resip", *common])
     with pytest.raises(SystemExit):
         exp_mod.main(["evaluate", "--variants=resip,kor", *common])

@@ -27,8 +27,14 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+# Run outputs that are committed as they grow (a run's metrics, records): a change there is not a change
+# of the code that produced a number.
+OUTPUT_DIRS = ("runs", "results")
+
+
 def git_revision(path: Path | str = ".") -> str:
-    """The checkout's commit, with `+dirty` when tracked files differ from it; `unknown` outside git."""
+    """The checkout's commit, with `+dirty` when tracked files other than the outputs under `runs/` and
+    `results/` differ from it; `unknown` outside git."""
 
     def git(*args: str) -> str:
         out = subprocess.run(["git", "-C", str(path), *args], capture_output=True, text=True, check=True)
@@ -36,10 +42,62 @@ def git_revision(path: Path | str = ".") -> str:
 
     try:
         rev = git("rev-parse", "--short", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no")
+        excluded = [f":(top,exclude){name}" for name in OUTPUT_DIRS]
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", ":(top)", *excluded)
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return rev + ("+dirty" if dirty else "")
+
+
+def policy_fingerprint(folder: Path | str) -> str:
+    """sha256 of a local policy folder's config.json and model.safetensors: which policy a record measured
+    (records of one policy can then be pooled, and records of a changed one refused)."""
+    import hashlib
+
+    folder = Path(folder)
+    digest = hashlib.sha256()
+    for name in ("config.json", "model.safetensors"):
+        file = folder / name
+        if not file.is_file():
+            raise FileNotFoundError(f"{file} is missing: a fingerprint needs a local policy folder")
+        digest.update(name.encode())
+        digest.update(file.read_bytes())
+    return digest.hexdigest()
+
+
+EPISODE_FIELDS = ("episode_success", "episode_length", "episode_return")
+
+
+def pooled_record(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """`lerobot-korr-eval` records of one policy and setting on consecutive seed ranges, as one record: the
+    episodes in seed order, the success and its Wilson interval over all of them, every command."""
+    if not records:
+        raise ValueError("pooling needs at least one record")
+    records = sorted(records, key=lambda r: r["seeds"][0])
+    for before, after in zip(records, records[1:], strict=False):
+        if after["seeds"][0] != before["seeds"][1] + 1:
+            raise ValueError(f"records do not cover consecutive seeds: {before['seeds']}, {after['seeds']}")
+    keys = ("policy", "task", "randomness", "disturbance")
+    for key in keys:
+        if len({r[key] for r in records}) > 1:
+            raise ValueError(f"records differ in {key}: {sorted({str(r[key]) for r in records})}")
+    n = sum(r["episodes"] for r in records)
+    k = sum(r["successes"] for r in records)
+    low, high = wilson_interval(k, n)
+    return {
+        **{key: records[0][key] for key in keys},
+        "success": k / n,
+        "ci95": [low, high],
+        "successes": k,
+        "episodes": n,
+        "seeds": [records[0]["seeds"][0], records[-1]["seeds"][1]],
+        "env_steps": sum(r["env_steps"] for r in records),
+        "wall_s": round(sum(r["wall_s"] for r in records), 1),
+        "commands": [r["command"] for r in records],
+        "git_revisions": sorted({r["git_revision"] for r in records}),
+        "machine": records[0]["machine"],
+        **{name: [v for r in records for v in r[name]] for name in EPISODE_FIELDS},
+    }
 
 
 def machine_description() -> dict[str, Any]:

@@ -111,6 +111,8 @@ def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
         raise ValueError(f"n_episodes and num_envs must be positive, got {cfg.n_episodes} and {cfg.num_envs}")
     if cfg.torch_num_threads > 0:
         torch.set_num_threads(cfg.torch_num_threads)
+    # The code that runs is the checkout as it is now (a long evaluation may see later commits land).
+    revision = git_revision(Path(__file__).parent)
     policy = load_policy(cfg.policy.path, cfg.policy.device)
     # The diffusion base draws noise from torch's generator: seed it so a record can be re-run exactly.
     torch.manual_seed(cfg.seed)
@@ -132,7 +134,7 @@ def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
         "env_steps": int(sum(episodes["lengths"])),
         "wall_s": round(wall, 1),
         "command": shlex.join(["lerobot-korr-eval", *sys.argv[1:]]),
-        "git_revision": git_revision(Path(__file__).parent),
+        "git_revision": revision,
         "machine": machine_description(),
         "episode_success": episodes["successes"],
         "episode_length": episodes["lengths"],
