@@ -269,6 +269,7 @@ def training_summary(exp: Experiment, variant: str) -> dict[str, Any]:
         "best": json.loads(best_info.read_text()) if best_info.exists() else None,
         "max_approx_kl": max(kl) if kl else None,
         "rss_mb_first_last": [memory[0], memory[-1]] if memory else None,
+        "rss_mb_peak": [max(m[0] for m in memory), max(m[1] for m in memory)] if memory else None,
         "command": " ".join(["lerobot-korr-train", *train_command(exp, variant, resume=True)[1:]]),
     }
 

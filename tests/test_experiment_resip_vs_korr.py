@@ -75,6 +75,8 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
     assert len(summary["evaluations"]) == 12
     assert summary["training"]["korr"]["iterations"] == 2 and summary["training"]["korr"]["wall_s"] > 0
     assert summary["training"]["korr"]["rss_mb_first_last"] is not None
+    peak_trainer, peak_workers = summary["training"]["korr"]["rss_mb_peak"]
+    assert peak_trainer >= summary["training"]["korr"]["rss_mb_first_last"][-1][0] > 0
     assert [m["dynamics"] for m in summary["prediction_error"]["models"]] == ["koopman"]
     for png in ("success_vs_env_steps.png", "prediction_error.png"):
         assert (results / png).read_bytes()[:4] == b"\x89PNG"
