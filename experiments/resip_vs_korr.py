@@ -82,6 +82,8 @@ PAPER = {
     "base": {"low": 47.97, "med": 23.93},
     "resip": {("low", False): 98.14, ("low", True): 85.35, ("med", False): 16.41},
     "korr": {("low", False): 98.73, ("low", True): 90.38, ("med", False): 22.27},
+    # Its table of non-linear dynamics (2-layer MLP), low w/o only.
+    "resip_mlp": {("low", False): 97.32},
 }
 
 # Training-time evaluation picks each variant's best checkpoint: 32 clean episodes on the trainer's eval
@@ -241,7 +243,8 @@ def _cell(record: dict[str, Any] | None) -> str:
 
 def _paper(name: str, randomness: str, disturbed: bool) -> str:
     if name == "base":
-        value = PAPER["base"].get(randomness)
+        # One DP number per level in the paper, spanning its w/o and w/ columns.
+        value = None if disturbed else PAPER["base"].get(randomness)
     else:
         value = PAPER.get(name, {}).get((randomness, disturbed))
     return "—" if value is None else f"{value:.2f}"
@@ -258,6 +261,11 @@ def training_summary(exp: Experiment, variant: str) -> dict[str, Any]:
         if r.get("memory/trainer_rss_mb") is not None
     ]
     best_info = run_dir(exp, variant) / "best" / "eval_info.json"
+
+    def first_last(key: str) -> list[float] | None:
+        values = [r[key] for r in train_rows if r.get(key) is not None]
+        return [values[0], values[-1]] if values else None
+
     return {
         "iterations": trained_iterations(exp, variant),
         "env_steps": train_rows[-1]["env_steps"] if train_rows else 0,
@@ -268,6 +276,14 @@ def training_summary(exp: Experiment, variant: str) -> dict[str, Any]:
         "eval_curve": evals,
         "best": json.loads(best_info.read_text()) if best_info.exists() else None,
         "max_approx_kl": max(kl) if kl else None,
+        "train_success": [
+            sum((r.get("train/success_rate") or 0) * r.get("train/episodes", 0) for r in train_rows),
+            sum(r.get("train/episodes", 0) for r in train_rows),
+        ]
+        if train_rows
+        else None,
+        "dynamics_loss_first_last": first_last("loss/dynamics"),
+        "spectral_radius_a_first_last": first_last("dynamics/spectral_radius_a"),
         "rss_mb_first_last": [memory[0], memory[-1]] if memory else None,
         "rss_mb_peak": [max(m[0] for m in memory), max(m[1] for m in memory)] if memory else None,
         "command": " ".join(["lerobot-korr-train", *train_command(exp, variant, resume=True)[1:]]),
@@ -318,7 +334,8 @@ def _table(names: list[str], records: dict, summaries: dict) -> str:
         "# ResiP vs KORR on one_leg (trained at low, w/o disturbance)",
         "",
         f"Success % [95 % Wilson CI] (episodes), seeds {EVAL_SEED}+ (held out from training and selection).",
-        "The paper's number (1024 rollouts, hundreds of millions of env steps) beside ours.",
+        "The paper's number (1024 rollouts, hundreds of millions of env steps) beside ours; it gives one",
+        "DP number per level (across w/o and w/), and the MLP's from its table of non-linear dynamics.",
         "",
         "| policy | env steps | low w/o | paper | low w/ | paper | med w/o (Table 2) | paper | med w/ |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -331,7 +348,39 @@ def _table(names: list[str], records: dict, summaries: dict) -> str:
             if (r, d) != ("med", True):
                 cells.append(_paper(name, r, d))
         lines.append(f"| {LABELS[name]} | {steps} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## Training (seed 1000, one_leg low w/o disturbance)",
+        "",
+        "Training-time evaluation: 32 clean episodes on seeds 1,000,000+ every 10 iterations; the best of",
+        "them is the policy evaluated above. Training episodes are the PPO rollouts (sampled residual).",
+        "",
+        "| variant | iterations | wall (h) | training episodes won | best (iteration: eval success) "
+        "| max approx KL | dynamics loss first → last | spectral radius of A first → last "
+        "| trainer RSS MB first → last (peak) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in names[1:]:
+        t = summaries[name]
+        best = t["best"]
+        won = f"{t['train_success'][0]:.0f} / {t['train_success'][1]}" if t["train_success"] else "—"
+        best_cell = f"{best['iteration']}: {100 * best['eval/success_rate']:.1f} %" if best else "—"
+        kl = f"{t['max_approx_kl']:.3f}" if t["max_approx_kl"] is not None else "—"
+        rss = "—"
+        if t["rss_mb_first_last"]:
+            trainer = [t["rss_mb_first_last"][0][0], t["rss_mb_first_last"][1][0]]
+            rss = f"{_pair(trainer, '.0f')} ({t['rss_mb_peak'][0]:.0f})"
+        dynamics = _pair(t["dynamics_loss_first_last"], ".4f")
+        radius = _pair(t["spectral_radius_a_first_last"], ".2f")
+        lines.append(
+            f"| {LABELS[name]} | {t['iterations']} | {t['wall_s'] / 3600:.2f} | {won} | {best_cell} | {kl} "
+            f"| {dynamics} | {radius} | {rss} |"
+        )
     return "\n".join(lines) + "\n"
+
+
+def _pair(values: list[float] | None, fmt: str) -> str:
+    return "—" if not values else f"{values[0]:{fmt}} → {values[1]:{fmt}}"
 
 
 def prediction_error(exp: Experiment, variants: list[str]) -> dict[str, Any] | None:
