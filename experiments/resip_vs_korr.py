@@ -77,6 +77,11 @@ LABELS = {
 }
 # (randomness, disturbance): Table 1 is low w/o and w/; Table 2 is the low-trained policies at med.
 SETTINGS = [("low", False), ("low", True), ("med", False), ("med", True)]
+# Each variant's last checkpoint too, at Table 1's settings: the best is picked on 32 noisy episodes (a
+# tie keeps the earlier one, down to iteration 0, the unrefined residual), the last shows what the whole
+# budget did.
+FINAL_SETTINGS = [("low", False), ("low", True)]
+FINAL = "_final"
 # The paper's one_leg numbers (%, 1024 rollouts each): Table 1, and Table 2's low -> med.
 PAPER = {
     "base": {"low": 47.97, "med": 23.93},
@@ -160,6 +165,10 @@ def best_policy(exp: Experiment, variant: str) -> Path:
     return run_dir(exp, variant) / "best" / "pretrained_model"
 
 
+def final_policy(exp: Experiment, variant: str) -> Path:
+    return run_dir(exp, variant) / "checkpoints" / f"{iterations_for(exp):06d}" / "pretrained_model"
+
+
 def record_path(exp: Experiment, name: str, randomness: str, disturbed: bool) -> Path:
     return exp.results / "eval" / f"{name}_{randomness}_{'w' if disturbed else 'wo'}.json"
 
@@ -168,17 +177,18 @@ def chunk_path(exp: Experiment, name: str, randomness: str, disturbed: bool, sta
     return exp.results / "eval" / "chunks" / f"{name}_{randomness}_{'w' if disturbed else 'wo'}_{start}.json"
 
 
-def policies_to_evaluate(exp: Experiment, variants: list[str]) -> dict[str, Path]:
-    """The base and the best policy of each variant whose training is done (a best found halfway may
-    still change)."""
-    found = {"base": exp.base}
+def policies_to_evaluate(exp: Experiment, variants: list[str]) -> dict[str, tuple[Path, list]]:
+    """name -> (policy, settings): the base, and the last and the best policy of each variant whose
+    training is done (a best found halfway may still change)."""
+    found: dict[str, tuple[Path, list]] = {"base": (exp.base, SETTINGS)}
     for variant in variants:
         done = trained_iterations(exp, variant)
         if done >= iterations_for(exp) and best_policy(exp, variant).exists():
-            found[variant] = best_policy(exp, variant)
+            found[variant + FINAL] = (final_policy(exp, variant), FINAL_SETTINGS)
+            found[variant] = (best_policy(exp, variant), SETTINGS)
         else:
             total = iterations_for(exp)
-            print(f"{variant}: {done}/{total} iterations; its best policy is evaluated when training ends")
+            print(f"{variant}: {done}/{total} iterations; its policies are evaluated when training ends")
     return found
 
 
@@ -204,8 +214,8 @@ def evaluate(exp: Experiment, variants: list[str]) -> None:
     """Each policy in the four settings, chunk by chunk; a setting's record pools its chunks."""
     from lerobot_korr.rl.evaluation import pooled_record, write_json_record
 
-    for name, policy in policies_to_evaluate(exp, variants).items():
-        for randomness, disturbed in SETTINGS:
+    for name, (policy, settings) in policies_to_evaluate(exp, variants).items():
+        for randomness, disturbed in settings:
             out = record_path(exp, name, randomness, disturbed)
             if out.exists() and json.loads(out.read_text())["episodes"] == exp.n_episodes:
                 continue
@@ -329,7 +339,7 @@ def export_policy(exp: Experiment, variant: str) -> Path | None:
     return target
 
 
-def _table(names: list[str], records: dict, summaries: dict) -> str:
+def _table(names: list[str], variants: list[str], records: dict, summaries: dict) -> str:
     lines = [
         "# ResiP vs KORR on one_leg (trained at low, w/o disturbance)",
         "",
@@ -341,13 +351,14 @@ def _table(names: list[str], records: dict, summaries: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for name in names:
-        steps = "0" if name == "base" else f"{summaries[name]['env_steps']:,}"
+        variant = name.removesuffix(FINAL)
+        steps = "0" if name == "base" else f"{summaries[variant]['env_steps']:,}"
         cells = []
         for r, d in SETTINGS:
             cells.append(_cell(records.get((name, r, d))))
             if (r, d) != ("med", True):
-                cells.append(_paper(name, r, d))
-        lines.append(f"| {LABELS[name]} | {steps} | " + " | ".join(cells) + " |")
+                cells.append(_paper(variant, r, d) if name == variant else "")
+        lines.append(f"| {_row_label(name, summaries)} | {steps} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "## Training (seed 1000, one_leg low w/o disturbance)",
@@ -360,7 +371,7 @@ def _table(names: list[str], records: dict, summaries: dict) -> str:
         "| trainer RSS MB first → last (peak) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name in names[1:]:
+    for name in variants:
         t = summaries[name]
         best = t["best"]
         won = f"{t['train_success'][0]:.0f} / {t['train_success'][1]}" if t["train_success"] else "—"
@@ -377,6 +388,16 @@ def _table(names: list[str], records: dict, summaries: dict) -> str:
             f"| {dynamics} | {radius} | {rss} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _row_label(name: str, summaries: dict) -> str:
+    variant = name.removesuffix(FINAL)
+    if name == "base":
+        return LABELS[name]
+    if name != variant:
+        return f"{LABELS[variant]}, last (iteration {summaries[variant]['iterations']})"
+    best = summaries[variant]["best"]
+    return f"{LABELS[variant]}, best (iteration {best['iteration']})" if best else LABELS[variant]
 
 
 def _pair(values: list[float] | None, fmt: str) -> str:
@@ -410,7 +431,7 @@ def report(exp: Experiment, variants: list[str]) -> None:
     from lerobot_korr.rl.evaluation import git_revision, machine_description
 
     exp.results.mkdir(parents=True, exist_ok=True)
-    names = ["base", *variants]
+    names = ["base", *(name for v in variants for name in (v, v + FINAL))]
     records = {
         (name, r, d): json.loads(p.read_text())
         for name in names
@@ -418,7 +439,7 @@ def report(exp: Experiment, variants: list[str]) -> None:
         if (p := record_path(exp, name, r, d)).exists()
     }
     summaries = {v: training_summary(exp, v) for v in variants}
-    (exp.results / "tables.md").write_text(_table(names, records, summaries))
+    (exp.results / "tables.md").write_text(_table(names, variants, records, summaries))
     plot_success(summaries, exp.results / "success_vs_env_steps.png")
     summary = {
         "evaluations": [
@@ -442,8 +463,11 @@ def status(exp: Experiment, variants: list[str]) -> None:
     for variant in variants:
         done = trained_iterations(exp, variant)
         print(f"{variant}: {done}/{iterations_for(exp)} iterations in {shown(run_dir(exp, variant))}")
-    for name in ["base", *variants]:
-        for r, d in SETTINGS:
+    evaluated = [("base", SETTINGS)]
+    for variant in variants:
+        evaluated += [(variant + FINAL, FINAL_SETTINGS), (variant, SETTINGS)]
+    for name, settings in evaluated:
+        for r, d in settings:
             p = record_path(exp, name, r, d)
             if p.exists():
                 state = f"{json.loads(p.read_text())['episodes']} episodes"

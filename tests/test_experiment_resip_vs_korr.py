@@ -69,10 +69,15 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
                 record = json.loads((results / "eval" / f"{name}_{level}_{dist}.json").read_text())
                 assert record["episodes"] == 2 and record["seeds"] == [500000, 500001]
                 assert record["disturbance"] == (dist == "w") and record["randomness"] == level
+    # Each variant's last checkpoint (iteration 2) too, at Table 1's settings only.
+    for name in ("resip_final", "korr_final"):
+        assert json.loads((results / "eval" / f"{name}_low_w.json").read_text())["episodes"] == 2
+        assert not (results / "eval" / f"{name}_med_wo.json").exists()
     table = (results / "tables.md").read_text()
-    assert "| ResiP | 40 |" in table and "| KORR (free A) | 40 |" in table and "98.14" in table
+    assert "| ResiP, best (iteration" in table and "| KORR (free A), last (iteration 2) | 40 |" in table
+    assert "98.14" in table
     summary = json.loads((results / "summary.json").read_text())
-    assert len(summary["evaluations"]) == 12
+    assert len(summary["evaluations"]) == 16
     assert summary["training"]["korr"]["iterations"] == 2 and summary["training"]["korr"]["wall_s"] > 0
     assert summary["training"]["korr"]["rss_mb_first_last"] is not None
     peak_trainer, peak_workers = summary["training"]["korr"]["rss_mb_peak"]
@@ -157,9 +162,10 @@ def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, mo
     exp_mod.main(["evaluate", "--variants=resip", *common])
     assert commands == []  # 89 of 90 iterations: not evaluated yet
     (runs / "resip" / "checkpoints" / "last").unlink()
-    (runs / "resip" / "checkpoints" / "000090").mkdir()
+    final = _policy_folder(runs / "resip" / "checkpoints" / "000090" / "pretrained_model")
     (runs / "resip" / "checkpoints" / "last").symlink_to("000090")
-    # Interrupted after one chunk of resip's first setting: rerun, it continues from the second chunk.
+    # Interrupted after one chunk of resip's first policy (its last checkpoint) and setting: rerun, it
+    # continues from the second chunk; then come the best policy's settings.
     original = exp_mod._run
 
     def stop_after_first(command):
@@ -172,8 +178,10 @@ def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, mo
     monkeypatch.setattr(exp_mod, "_run", original)
     commands.clear()
     exp_mod.main(["evaluate", "--variants=resip", *common])
-    assert len(commands) == 4 * 3 - 1 and all(f"--policy.path={best}" in c for c in commands)
-    assert "--seed=500004" in commands[0]
+    assert len(commands) == 2 * 3 - 1 + 4 * 3 and "--seed=500004" in commands[0]
+    assert all(f"--policy.path={final}" in c for c in commands[:5])
+    assert all(f"--policy.path={best}" in c for c in commands[5:])
+    assert not (results / "eval" / "resip_final_med_wo.json").exists()
 
     # A retrained best with a chunk left to do is refused: its chunks would pool with the old one's.
     (results / "eval" / "resip_low_wo.json").unlink()
