@@ -364,7 +364,8 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
         "## Training (seed 1000, one_leg low w/o disturbance)",
         "",
         "Training-time evaluation: 32 clean episodes on seeds 1,000,000+ every 10 iterations; the best of",
-        "them is the policy evaluated above. Training episodes are the PPO rollouts (sampled residual).",
+        "them (a tie keeps the earlier) and the last checkpoint are the policies evaluated above. Training",
+        "episodes are the PPO rollouts (sampled residual). Wall time sums the iterations' own clocks.",
         "",
         "| variant | iterations | wall (h) | training episodes won | best (iteration: eval success) "
         "| max approx KL | dynamics loss first → last | spectral radius of A first → last "
