@@ -369,8 +369,8 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
         "",
         "| variant | iterations | wall (h) | training episodes won | best (iteration: eval success) "
         "| max approx KL | dynamics loss first → last | spectral radius of A first → last "
-        "| trainer RSS MB first → last (peak) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| trainer RSS MB first → last (peak) | last residual's mean / its std (pos, rot, grip) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in variants:
         t = summaries[name]
@@ -384,9 +384,11 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
             rss = f"{_pair(trainer, '.0f')} ({t['rss_mb_peak'][0]:.0f})"
         dynamics = _pair(t["dynamics_loss_first_last"], ".4f")
         radius = _pair(t["spectral_radius_a_first_last"], ".2f")
+        size = t.get("residual_size_last")
+        size_cell = ", ".join(f"{v:.2f}" for v in size["mean_over_std"].values()) if size else "—"
         lines.append(
             f"| {LABELS[name]} | {t['iterations']} | {t['wall_s'] / 3600:.2f} | {won} | {best_cell} | {kl} "
-            f"| {dynamics} | {radius} | {rss} |"
+            f"| {dynamics} | {radius} | {rss} | {size_cell} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -428,6 +430,27 @@ def prediction_error(exp: Experiment, variants: list[str]) -> dict[str, Any] | N
     return json.loads(out.read_text())
 
 
+def residual_sizes(exp: Experiment, variants: list[str]) -> dict[str, Any] | None:
+    """experiments/residual_size.py on the last and the best policy of each trained variant."""
+    done = [v for v in variants if trained_iterations(exp, v) >= iterations_for(exp)]
+    policies = [p for v in done for p in (final_policy(exp, v), best_policy(exp, v)) if p.exists()]
+    if not policies:
+        return None
+    out = exp.results / "residual_size.json"
+    _run(
+        [
+            sys.executable,
+            shown(REPO / "experiments" / "residual_size.py"),
+            "--policies=" + ",".join(shown(p) for p in policies),
+            "--seed=300000",
+            "--n_episodes=2",
+            *(flag for flag in exp.env_flags if flag.startswith("--env.episode_length=")),
+            f"--output={shown(out)}",
+        ]
+    )
+    return json.loads(out.read_text())
+
+
 def report(exp: Experiment, variants: list[str]) -> None:
     from lerobot_korr.rl.evaluation import git_revision, machine_description
 
@@ -440,6 +463,12 @@ def report(exp: Experiment, variants: list[str]) -> None:
         if (p := record_path(exp, name, r, d)).exists()
     }
     summaries = {v: training_summary(exp, v) for v in variants}
+    sizes = residual_sizes(exp, variants)
+    for v in variants:
+        final = shown(final_policy(exp, v))
+        summaries[v]["residual_size_last"] = next(
+            (p for p in (sizes or {}).get("policies", []) if p["policy"] == final), None
+        )
     (exp.results / "tables.md").write_text(_table(names, variants, records, summaries))
     plot_success(summaries, exp.results / "success_vs_env_steps.png")
     summary = {

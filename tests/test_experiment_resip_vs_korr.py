@@ -25,6 +25,10 @@ def _run_in_process(command: list[str]) -> None:
         "lerobot-korr-prediction-error": prediction_error.main,
     }
     name = Path(command[0]).name
+    if command[0] == sys.executable:  # an experiment script
+        script = Path(command[1])
+        assert load_experiment(script.stem).main(command[2:]) == 0, command
+        return
     saved = sys.argv
     sys.argv = [name, *command[1:]]
     try:
@@ -83,6 +87,8 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
     peak_trainer, peak_workers = summary["training"]["korr"]["rss_mb_peak"]
     assert peak_trainer >= summary["training"]["korr"]["rss_mb_first_last"][-1][0] > 0
     assert [m["dynamics"] for m in summary["prediction_error"]["models"]] == ["koopman"]
+    size = summary["training"]["korr"]["residual_size_last"]
+    assert size["steps"] == 2 * 12 and set(size["mean_over_std"]) == {"pos", "rot", "grip"}
     for png in ("success_vs_env_steps.png", "prediction_error.png"):
         assert (results / png).read_bytes()[:4] == b"\x89PNG"
 
