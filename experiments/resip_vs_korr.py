@@ -211,7 +211,7 @@ def check_fingerprint(exp: Experiment, name: str, policy: Path) -> str:
 
 
 def evaluate(exp: Experiment, variants: list[str]) -> None:
-    """Each policy in the four settings, chunk by chunk; a setting's record pools its chunks."""
+    """Each policy in its settings, chunk by chunk; a setting's record pools its chunks."""
     from lerobot_korr.rl.evaluation import pooled_record, write_json_record
 
     for name, (policy, settings) in policies_to_evaluate(exp, variants).items():
