@@ -286,6 +286,8 @@ def training_summary(exp: Experiment, variant: str) -> dict[str, Any]:
         "eval_curve": evals,
         "best": json.loads(best_info.read_text()) if best_info.exists() else None,
         "max_approx_kl": max(kl) if kl else None,
+        # How many of the `update_epochs` ran before the KL early stop, on average.
+        "mean_ppo_epochs": sum(r["ppo/epochs"] for r in train_rows) / len(train_rows) if train_rows else None,
         "train_success": [
             sum((r.get("train/success_rate") or 0) * r.get("train/episodes", 0) for r in train_rows),
             sum(r.get("train/episodes", 0) for r in train_rows),
@@ -368,9 +370,10 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
         "episodes are the PPO rollouts (sampled residual). Wall time sums the iterations' own clocks.",
         "",
         "| variant | iterations | wall (h) | training episodes won | best (iteration: eval success) "
-        "| max approx KL | dynamics loss first → last | spectral radius of A first → last "
-        "| trainer RSS MB first → last (peak) | last residual's mean / its std (pos, rot, grip) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| PPO epochs run (mean) | max approx KL | dynamics loss first → last "
+        "| spectral radius of A first → last | trainer RSS MB first → last (peak) "
+        "| last residual's mean / its std (pos, rot, grip) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in variants:
         t = summaries[name]
@@ -387,7 +390,8 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
         size = t.get("residual_size_last")
         size_cell = ", ".join(f"{v:.2f}" for v in size["mean_over_std"].values()) if size else "—"
         lines.append(
-            f"| {LABELS[name]} | {t['iterations']} | {t['wall_s'] / 3600:.2f} | {won} | {best_cell} | {kl} "
+            f"| {LABELS[name]} | {t['iterations']} | {t['wall_s'] / 3600:.2f} | {won} | {best_cell} "
+            f"| {t['mean_ppo_epochs']:.1f} | {kl} "
             f"| {dynamics} | {radius} | {rss} | {size_cell} |"
         )
     return "\n".join(lines) + "\n"
