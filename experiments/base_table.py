@@ -41,28 +41,19 @@ def chunk_path(out: Path, randomness: str, disturbed: bool, start: int) -> Path:
 FINGERPRINT = "policy_fingerprint.json"
 
 
-def fingerprint(policy: str) -> str:
-    """What the chunks measured: the fingerprint of a local policy folder (relative to the repository)."""
-    from lerobot_korr.rl.evaluation import policy_fingerprint
-
-    return policy_fingerprint(Path(policy) if Path(policy).is_absolute() else REPO / policy)
-
-
 def check_fingerprint(policy: str, out: Path) -> None:
     """Record the policy the chunks in `out` measure, or refuse a different one."""
-    record = out / FINGERPRINT
-    now = {"policy": policy, "sha256": fingerprint(policy)}
-    if record.exists():
-        saved = json.loads(record.read_text())
-        if saved["sha256"] != now["sha256"]:
-            chunks = list(out.glob("*_w*_*.json"))
-            raise SystemExit(
-                f"{out} holds chunks of another policy ({saved['policy']}, sha256 {saved['sha256'][:12]}); "
-                f"{policy} is now {now['sha256'][:12]}. Move those {len(chunks)} chunks and {FINGERPRINT} "
-                "away (or pass another --out) before measuring the new one."
-            )
-        return
-    record.write_text(json.dumps(now, indent=2) + "\n")
+    from lerobot_korr.rl.evaluation import recorded_fingerprint
+
+    folder = Path(policy) if Path(policy).is_absolute() else REPO / policy
+    now, saved = recorded_fingerprint(out / FINGERPRINT, folder, policy)
+    if saved["sha256"] != now:
+        chunks = list(out.glob("*_w*_*.json"))
+        raise SystemExit(
+            f"{out} holds chunks of another policy ({saved['policy']}, sha256 {saved['sha256'][:12]}); "
+            f"{policy} is now {now[:12]}. Move those {len(chunks)} chunks and {FINGERPRINT} "
+            "away (or pass another --out) before measuring the new one."
+        )
 
 
 def run(policy: str, out: Path, chunk: int, settings: list[tuple[str, bool, int]]) -> None:

@@ -195,13 +195,11 @@ def policies_to_evaluate(exp: Experiment, variants: list[str]) -> dict[str, tupl
 def check_fingerprint(exp: Experiment, name: str, policy: Path) -> str:
     """The chunks of `name` measure one policy: its fingerprint is recorded beside them at the first chunk,
     and a changed policy is refused (its chunks would be pooled with the old one's)."""
-    from lerobot_korr.rl.evaluation import policy_fingerprint, write_json_record
+    from lerobot_korr.rl.evaluation import recorded_fingerprint
 
     path = exp.results / "eval" / "chunks" / f"{name}.fingerprint.json"
-    now = policy_fingerprint(policy)
-    if not path.exists():
-        write_json_record(path, {"policy": shown(policy), "sha256": now})
-    elif (saved := json.loads(path.read_text()))["sha256"] != now:
+    now, saved = recorded_fingerprint(path, policy, shown(policy))
+    if saved["sha256"] != now:
         raise SystemExit(
             f"{shown(policy)} is not the policy whose chunks are in {shown(path.parent)} (sha256 "
             f"{now[:12]}, recorded {saved['sha256'][:12]}). Move the {name}_* chunks and {path.name} away "

@@ -65,6 +65,19 @@ def policy_fingerprint(folder: Path | str) -> str:
     return digest.hexdigest()
 
 
+def recorded_fingerprint(record: Path | str, folder: Path | str, label: str) -> tuple[str, dict[str, Any]]:
+    """(the fingerprint of the policy in `folder` now, the record of the policy that `record` names). The
+    first call writes `record`, naming `label`; compare the two to refuse adding to another policy's
+    records."""
+    import json
+
+    now = policy_fingerprint(folder)
+    record = Path(record)
+    if not record.exists():
+        write_json_record(record, {"policy": label, "sha256": now})
+    return now, json.loads(record.read_text())
+
+
 EPISODE_FIELDS = ("episode_success", "episode_length", "episode_return")
 
 
