@@ -23,12 +23,16 @@ import math
 import time
 from pathlib import Path
 
+from lerobot_korr.envs.furniture_env import ACTION_DIM, ACTION_PARTS
+
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "configs" / "train" / "korr_one_leg_low.yaml"
 OUT = REPO / "results" / "exploration_noise"
 REPORT = REPO / "results" / "exploration_noise_one_leg_low.md"
-# Action layout of the furniture env: position 3, 6D rotation 6, gripper 1.
-DIMS = {"pos": range(0, 3), "rot": range(3, 9), "grip": range(9, 10), "all": range(0, 10)}
+DIMS = {
+    **{name: range(part.start, part.stop) for name, part in ACTION_PARTS.items()},
+    "all": range(ACTION_DIM),
+}
 
 
 def record_path(out: Path, log_std: float | None, dims: str, seed: int, episodes: int) -> Path:

@@ -24,8 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-# Action layout of the furniture env: position 3, 6D rotation 6, gripper 1.
-GROUPS = {"pos": slice(0, 3), "rot": slice(3, 9), "grip": slice(9, 10)}
+from lerobot_korr.envs.furniture_env import ACTION_PARTS
 
 
 def residual_size(path: str, seed: int, n_episodes: int, episode_length: int | None = None) -> dict:
@@ -54,17 +53,17 @@ def residual_size(path: str, seed: int, n_episodes: int, episode_length: int | N
                     break
     finally:
         env.close()
-    ratio = np.abs(np.stack(means)) / std
+    size = np.abs(np.stack(means))
+    ratio = size / std
     scale = float(policy.config.action_scale)
+    parts = ACTION_PARTS.items()
     return {
         "policy": path,
         "steps": len(means),
-        "std": {name: float(std[group].mean()) for name, group in GROUPS.items()},
-        "mean_over_std": {name: float(ratio[:, group].mean()) for name, group in GROUPS.items()},
-        "p95_over_std": {name: float(np.percentile(ratio[:, group], 95)) for name, group in GROUPS.items()},
-        "executed_change": {
-            name: float(scale * (ratio[:, group] * std[group]).mean()) for name, group in GROUPS.items()
-        },
+        "std": {name: float(std[part].mean()) for name, part in parts},
+        "mean_over_std": {name: float(ratio[:, part].mean()) for name, part in parts},
+        "p95_over_std": {name: float(np.percentile(ratio[:, part], 95)) for name, part in parts},
+        "executed_change": {name: float(scale * size[:, part].mean()) for name, part in parts},
     }
 
 

@@ -40,6 +40,8 @@ N_SUBSTEPS = round(1.0 / (CONTROL_HZ * TIMESTEP))
 WORKSPACE_LOW = np.array([0.20, -0.45, 0.005])
 WORKSPACE_HIGH = np.array([0.85, 0.40, 0.60])
 ACTION_DIM = 10
+# The action's layout: target position 3, 6D rotation 6, gripper 1.
+ACTION_PARTS = {"pos": slice(0, 3), "rot": slice(3, 9), "grip": slice(9, 10)}
 AGENT_POS_DIM = 16
 OBS_TYPES = ("state", "pixels_state")
 
@@ -117,9 +119,9 @@ class FurnitureEnv(gym.Env):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action contains NaN or infinite values: {action}")
-        pos = np.clip(action[:3], WORKSPACE_LOW, WORKSPACE_HIGH)
-        rot = matrix_from_rot6d(action[3:9])
-        grip = float(np.clip(action[9], -1.0, 1.0))
+        pos = np.clip(action[ACTION_PARTS["pos"]], WORKSPACE_LOW, WORKSPACE_HIGH)
+        rot = matrix_from_rot6d(action[ACTION_PARTS["rot"]])
+        grip = float(np.clip(action[ACTION_PARTS["grip"]][0], -1.0, 1.0))
 
         data, model = self.world.data, self.world.model
         data.ctrl[self.world.arm_actuators] = self.ik.solve(pos, rot)
