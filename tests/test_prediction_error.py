@@ -20,7 +20,8 @@ class LinearSystem(torch.nn.Module):
 
     def __init__(self, a: torch.Tensor, b: torch.Tensor) -> None:
         super().__init__()
-        self.a, self.b = a, b
+        self.register_buffer("a", a)
+        self.register_buffer("b", b)
 
     def encode(self, x):
         return x
@@ -39,6 +40,15 @@ def _linear_trajectories(system: LinearSystem, n: int = 3, length: int = 30) -> 
             x.append(system.step_encoded(x[-1][None], actions[t][None])[0])
         out.append(Trajectory(torch.stack(x), actions))
     return out
+
+
+def test_an_exploding_model_stays_finite_at_horizon_20():
+    # A spectral radius of 16 (the free A's at N(0, 1) init) multiplies the error by 256 a step.
+    truth = LinearSystem(torch.eye(4) * 0.9, torch.ones(4, 2) * 0.1)
+    exploding = LinearSystem(torch.eye(4) * 16.0, torch.ones(4, 2) * 0.1)
+    errors = multistep_errors(exploding, _linear_trajectories(truth), horizon=20)
+    assert np.all(np.isfinite(errors["relative_mse"]))
+    assert errors["mse"][0, 19] > 1e40 * errors["mse"][0, 0]
 
 
 def test_an_exact_model_scores_zero_and_a_wrong_one_grows_with_the_horizon():

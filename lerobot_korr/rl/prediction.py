@@ -11,6 +11,7 @@ comparable across models.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Any
 
@@ -57,6 +58,10 @@ def multistep_errors(dynamics: Any, trajectories: list[Trajectory], horizon: int
     if not usable:
         longest = max((t.states.shape[0] for t in trajectories), default=0)
         raise ValueError(f"no rollout has more than {horizon} steps (the longest has {longest})")
+    # In float64: a free A with spectral radius ~16 multiplies the error by ~250 a step, which overflows
+    # float32 before k = 20; the comparison should show how fast it grows, not `inf`.
+    dynamics = copy.deepcopy(dynamics).double()
+    usable = [Trajectory(t.states.double(), t.actions.double()) for t in usable]
     encoded = [dynamics.encode(t.states) for t in usable]
     pooled = torch.cat(encoded)
     variance = pooled.var(dim=0, unbiased=False).mean().clamp_min(1e-12)
