@@ -294,6 +294,9 @@ def training_summary(exp: Experiment, variant: str) -> dict[str, Any]:
         else None,
         "dynamics_loss_first_last": first_last("loss/dynamics"),
         "spectral_radius_a_first_last": first_last("dynamics/spectral_radius_a"),
+        # Scale-free (1.0: no better than predicting the targets' mean); runs older than the metric (KORR
+        # with the free A) do not have it.
+        "dynamics_relative_error_first_last": first_last("dynamics/relative_error"),
         "rss_mb_first_last": [memory[0], memory[-1]] if memory else None,
         "rss_mb_peak": [max(m[0] for m in memory), max(m[1] for m in memory)] if memory else None,
         "command": " ".join(["lerobot-korr-train", *train_command(exp, variant, resume=True)[1:]]),
@@ -369,9 +372,10 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
         "",
         "| variant | iterations | wall (h) | training episodes won | best (iteration: eval success) "
         "| PPO epochs run (mean) | max approx KL | dynamics loss first → last "
+        "| dynamics error / target variance first → last "
         "| spectral radius of A first → last | trainer RSS MB first → last (peak) "
         "| last residual's mean / its std (pos, rot, grip) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in variants:
         t = summaries[name]
@@ -384,13 +388,14 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
             trainer = [t["rss_mb_first_last"][0][0], t["rss_mb_first_last"][1][0]]
             rss = f"{_pair(trainer, '.0f')} ({t['rss_mb_peak'][0]:.0f})"
         dynamics = _pair(t["dynamics_loss_first_last"], ".4f")
+        relative = _pair(t.get("dynamics_relative_error_first_last"), ".3g")
         radius = _pair(t["spectral_radius_a_first_last"], ".2f")
         size = t.get("residual_size_last")
         size_cell = ", ".join(f"{v:.2f}" for v in size["mean_over_std"].values()) if size else "—"
         lines.append(
             f"| {LABELS[name]} | {t['iterations']} | {t['wall_s'] / 3600:.2f} | {won} | {best_cell} "
             f"| {t['mean_ppo_epochs']:.1f} | {kl} "
-            f"| {dynamics} | {radius} | {rss} | {size_cell} |"
+            f"| {dynamics} | {relative} | {radius} | {rss} | {size_cell} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -142,3 +142,52 @@ def test_dynamics_loss_is_a_mean_over_within_episode_transitions():
     assert stats["loss/dynamics"] == pytest.approx((1 + 4 + 9) / 3)
     # d/dd = mean over the 3 kept rows of 2 (d - x_next0) = -4 at d = 0; the actor group is (w, d).
     assert stats["grad_norm/actor"] == pytest.approx(4.0)
+
+
+class ScaledLift(nn.Module):
+    """z = c * x, z' = c * (x + a): `imagine` is exact for x' = x + a, and scale-free errors ignore c."""
+
+    def __init__(self, scale: float, offset: float = 0.0) -> None:
+        super().__init__()
+        self.scale = nn.Parameter(torch.tensor(scale))
+        self.offset = offset
+
+    def imagine(self, x, a):
+        return self.scale * (x + a + self.offset)
+
+    def encode(self, x):
+        return self.scale * x
+
+
+def _transitions(n: int = 64):
+    gen = torch.Generator().manual_seed(0)
+    buf = RolloutBuffer(1, n, state_dim=3, action_dim=3)
+    buf.x = torch.randn(1, n, 3, generator=gen)
+    buf.a_exe = torch.randn(1, n, 3, generator=gen)
+    buf.x_next = buf.x + buf.a_exe
+    buf.dynamics_mask = torch.ones(1, n)
+    return buf
+
+
+def test_dynamics_relative_error_is_scale_free_and_masked():
+    from lerobot_korr.rl.update import dynamics_relative_error
+
+    buf = _transitions()
+    exact = SimpleNamespace(dynamics=ScaledLift(1.0))
+    assert dynamics_relative_error(exact, buf) == pytest.approx(0.0, abs=1e-12)
+    # A constant offset of 0.5 in every dim: the error is 0.25, whatever the lift's scale does to it.
+    small, large = (
+        SimpleNamespace(dynamics=ScaledLift(0.1, 0.5)),
+        SimpleNamespace(dynamics=ScaledLift(10.0, 0.5)),
+    )
+    variance = float(buf.x_next.reshape(-1, 3).var(dim=0, unbiased=False).mean())
+    assert dynamics_relative_error(small, buf) == pytest.approx(0.25 / variance, rel=1e-5)
+    assert dynamics_relative_error(large, buf) == pytest.approx(0.25 / variance, rel=1e-5)
+    # A transition across a reset is not one: its error counts nowhere.
+    buf.x_next[0, 0] += 100.0
+    buf.dynamics_mask[0, 0] = 0.0
+    kept = buf.x_next[0, 1:]
+    assert dynamics_relative_error(exact, buf) == pytest.approx(0.0, abs=1e-12)
+    assert dynamics_relative_error(small, buf) == pytest.approx(
+        0.25 / float(kept.var(dim=0, unbiased=False).mean()), rel=1e-5
+    )

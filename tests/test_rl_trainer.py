@@ -291,6 +291,9 @@ def test_other_variants_train(tmp_path, base_dir, dynamics):
     # Only a Koopman model has an A whose spectral radius is logged; the CSV carries the column.
     radius = rows[-1].get("dynamics/spectral_radius_a")
     assert (radius is not None and radius > 0) == (dynamics == "koopman")
+    # A model that learns has a scale-free one-step error; ResiP has none.
+    relative = rows[-1].get("dynamics/relative_error")
+    assert (relative is not None and math.isfinite(relative) and relative > 0) == (dynamics != "none")
     header = (tmp_path / "run" / "metrics.csv").read_text().splitlines()[0].split(",")
     assert "dynamics/spectral_radius_a" in header
 

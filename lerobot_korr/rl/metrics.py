@@ -31,6 +31,7 @@ CSV_COLUMNS = (
     "loss/entropy",
     "loss/dynamics",
     "dynamics/spectral_radius_a",
+    "dynamics/relative_error",
     "ppo/approx_kl",
     "ppo/clip_fraction",
     "ppo/explained_variance",

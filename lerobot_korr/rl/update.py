@@ -203,4 +203,32 @@ def ppo_update(
     operator = getattr(getattr(policy, "dynamics", None), "operator", None)
     if operator is not None:
         stats["dynamics/spectral_radius_a"] = operator.spectral_radius()
+    dynamics = getattr(policy, "dynamics", None)
+    if dynamics is not None and any(True for _ in dynamics.parameters()):  # not ResiP's NoDynamics
+        stats["dynamics/relative_error"] = dynamics_relative_error(policy, buffer, dist)
     return stats
+
+
+@torch.no_grad()
+def dynamics_relative_error(policy: Any, buffer: RolloutBuffer, dist: Distributed = SINGLE_PROCESS) -> float:
+    """The dynamics model's one-step error on the rollout's within-episode transitions, divided by the
+    variance of its targets (g(x') for Koopman, x' for the MLP): 1.0 is no better than predicting their
+    mean. The raw loss is not comparable over training: a Koopman lift that shrinks lowers it without
+    predicting any better."""
+    dynamics = policy.dynamics
+    mask = buffer.dynamics_mask.reshape(-1, 1)
+    x = buffer.x.reshape(-1, buffer.state_dim)
+    predicted = dynamics.imagine(x, buffer.a_exe.reshape(-1, buffer.action_dim))
+    target = dynamics.encode(buffer.x_next.reshape(-1, buffer.state_dim))
+    squared_error = ((predicted - target).pow(2).mean(dim=-1, keepdim=True) * mask).sum()
+    moments = torch.cat(
+        [torch.stack([squared_error, mask.sum()]), (target * mask).sum(0), (target.pow(2) * mask).sum(0)]
+    ).double()
+    summed = dist.all_sum(moments)
+    n = float(summed[1])
+    if n == 0:
+        return float("nan")
+    dim = target.shape[-1]
+    mean, mean_square = summed[2 : 2 + dim] / n, summed[2 + dim :] / n
+    variance = float((mean_square - mean.pow(2)).clamp_min(0).mean())
+    return float(summed[0]) / n / variance if variance > 0 else float("nan")
