@@ -61,12 +61,14 @@ def shown(path: Path) -> str:
     return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
 
 
-# name -> overrides of the shared config. The order is the order of training (the budget's priority).
+# name -> overrides of the shared config. The order is the order of training (the budget's priority):
+# the stable A before the MLP, since the free A's measured trouble (README, "KORR with the free A") makes
+# free against stable the question the policy's default waits on.
 VARIANTS: dict[str, list[str]] = {
     "resip": ["--policy.dynamics=none"],
     "korr": ["--policy.dynamics=koopman", "--policy.koopman_operator=free"],
-    "resip_mlp": ["--policy.dynamics=mlp"],
     "korr_stable": ["--policy.dynamics=koopman", "--policy.koopman_operator=stable"],
+    "resip_mlp": ["--policy.dynamics=mlp"],
 }
 LABELS = {
     "base": "DP (base)",
