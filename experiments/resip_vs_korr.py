@@ -179,15 +179,35 @@ def chunk_path(exp: Experiment, name: str, randomness: str, disturbed: bool, sta
     return exp.results / "eval" / "chunks" / f"{name}_{randomness}_{'w' if disturbed else 'wo'}_{start}.json"
 
 
+def residual_is_zero(policy: Path) -> bool:
+    """Whether the korr save's residual mean is 0 for every input (its actor's last layer is all zeros,
+    as a fresh residual's is): its deterministic episodes are then the base's own."""
+    from safetensors.torch import load_file
+
+    weights = load_file(policy / "model.safetensors")
+    layers = sorted(
+        int(k.split(".")[1]) for k in weights if k.startswith("actor_mean.") and k.endswith("weight")
+    )
+    if not layers:
+        raise ValueError(f"{shown(policy)} has no actor_mean layers: not a korr save")
+    last = f"actor_mean.{layers[-1]}"
+    bias = weights.get(f"{last}.bias")
+    return not weights[f"{last}.weight"].any() and (bias is None or not bias.any())
+
+
 def policies_to_evaluate(exp: Experiment, variants: list[str]) -> dict[str, tuple[Path, list]]:
     """name -> (policy, settings): the base, and the last and the best policy of each variant whose
-    training is done (a best found halfway may still change)."""
+    training is done (a best found halfway may still change). A best whose residual is exactly zero (the
+    start, iteration 0) is the base and is not evaluated again; the table shows the base's row for it."""
     found: dict[str, tuple[Path, list]] = {"base": (exp.base, SETTINGS)}
     for variant in variants:
         done = trained_iterations(exp, variant)
         if done >= iterations_for(exp) and best_policy(exp, variant).exists():
             found[variant + FINAL] = (final_policy(exp, variant), FINAL_SETTINGS)
-            found[variant] = (best_policy(exp, variant), SETTINGS)
+            if residual_is_zero(best_policy(exp, variant)):
+                print(f"{variant}: its best has a zero residual (the base's episodes); not evaluated again")
+            else:
+                found[variant] = (best_policy(exp, variant), SETTINGS)
         else:
             total = iterations_for(exp)
             print(f"{variant}: {done}/{total} iterations; its policies are evaluated when training ends")
@@ -359,8 +379,11 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
         variant = name.removesuffix(FINAL)
         steps = "0" if name == "base" else f"{summaries[variant]['env_steps']:,}"
         cells = []
+        # A zero-residual best not evaluated on its own (policies_to_evaluate) shows the base's episodes.
+        best_is_base = name in summaries and summaries[name].get("best_is_base")
+        same = "base" if best_is_base else name
         for r, d in SETTINGS:
-            cells.append(_cell(records.get((name, r, d))))
+            cells.append(_cell(records.get((name, r, d)) or records.get((same, r, d))))
             if (r, d) != ("med", True):
                 cells.append(_paper(variant, r, d) if name == variant else "")
         lines.append(f"| {_row_label(name, summaries)} | {steps} | " + " | ".join(cells) + " |")
@@ -409,7 +432,10 @@ def _row_label(name: str, summaries: dict) -> str:
     if name != variant:
         return f"{LABELS[variant]}, last (iteration {summaries[variant]['iterations']})"
     best = summaries[variant]["best"]
-    return f"{LABELS[variant]}, best (iteration {best['iteration']})" if best else LABELS[variant]
+    if not best:
+        return LABELS[variant]
+    zero = ", zero residual: the base" if summaries[variant].get("best_is_base") else ""
+    return f"{LABELS[variant]}, best (iteration {best['iteration']}{zero})"
 
 
 def _pair(values: list[float] | None, fmt: str) -> str:
@@ -472,6 +498,8 @@ def report(exp: Experiment, variants: list[str]) -> None:
         if (p := record_path(exp, name, r, d)).exists()
     }
     summaries = {v: training_summary(exp, v) for v in variants}
+    for v in variants:
+        summaries[v]["best_is_base"] = best_policy(exp, v).exists() and residual_is_zero(best_policy(exp, v))
     sizes = residual_sizes(exp, variants)
     for v in variants:
         final = shown(final_policy(exp, v))
@@ -506,8 +534,12 @@ def status(exp: Experiment, variants: list[str]) -> None:
     for variant in variants:
         evaluated += [(variant + FINAL, FINAL_SETTINGS), (variant, SETTINGS)]
     for name, settings in evaluated:
+        best = best_policy(exp, name) if name in variants else None
         for r, d in settings:
             p = record_path(exp, name, r, d)
+            if not p.exists() and best is not None and best.exists() and residual_is_zero(best):
+                print(f"  eval {name} {r} {'w/' if d else 'w/o'}: the base's (its best has a zero residual)")
+                continue
             if p.exists():
                 state = f"{json.loads(p.read_text())['episodes']} episodes"
             else:

@@ -67,21 +67,29 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
     assert [exp_mod.trained_iterations(exp, v) for v in ("resip", "korr")] == [2, 2]
 
     results = tmp_path / "results"
-    for name in ("base", "resip", "korr"):
-        for level in ("low", "med"):
-            for dist in ("wo", "w"):
-                record = json.loads((results / "eval" / f"{name}_{level}_{dist}.json").read_text())
-                assert record["episodes"] == 2 and record["seeds"] == [500000, 500001]
-                assert record["disturbance"] == (dist == "w") and record["randomness"] == level
+    for level in ("low", "med"):
+        for dist in ("wo", "w"):
+            record = json.loads((results / "eval" / f"base_{level}_{dist}.json").read_text())
+            assert record["episodes"] == 2 and record["seeds"] == [500000, 500001]
+            assert record["disturbance"] == (dist == "w") and record["randomness"] == level
+    # The tiny base never succeeds, so each best is iteration 0: a zero residual, the base's episodes,
+    # not evaluated again but shown with the base's numbers.
+    for name in ("resip", "korr"):
+        assert exp_mod.residual_is_zero(runs / name / "best" / "pretrained_model")
+        assert not list((results / "eval").glob(f"{name}_low_*.json"))
     # Each variant's last checkpoint (iteration 2) too, at Table 1's settings only.
     for name in ("resip_final", "korr_final"):
         assert json.loads((results / "eval" / f"{name}_low_w.json").read_text())["episodes"] == 2
         assert not (results / "eval" / f"{name}_med_wo.json").exists()
     table = (results / "tables.md").read_text()
-    assert "| ResiP, best (iteration" in table and "| KORR (free A), last (iteration 2) | 40 |" in table
-    assert "98.14" in table
+    assert "| KORR (free A), last (iteration 2) | 40 |" in table and "98.14" in table
+    base_row = next(line for line in table.splitlines() if line.startswith("| DP (base)"))
+    best_row = next(
+        line for line in table.splitlines() if line.startswith("| ResiP, best (iteration 0, zero")
+    )
+    assert best_row.split("|")[3] == base_row.split("|")[3]  # low w/o: the base's cell
     summary = json.loads((results / "summary.json").read_text())
-    assert len(summary["evaluations"]) == 16
+    assert len(summary["evaluations"]) == 4 + 2 * 2 and summary["training"]["resip"]["best_is_base"]
     assert summary["training"]["korr"]["iterations"] == 2 and summary["training"]["korr"]["wall_s"] > 0
     assert summary["training"]["korr"]["rss_mb_first_last"] is not None
     peak_trainer, peak_workers = summary["training"]["korr"]["rss_mb_peak"]
@@ -101,6 +109,35 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
     shutil.rmtree(base)
     loaded = KORRPolicy.from_pretrained(moved / "policies" / "korr")
     assert loaded.config.dynamics == "koopman"
+
+
+def _korr_weights(last_layer: float) -> bytes:
+    """A korr save's residual weights whose actor's last layer is `last_layer` everywhere."""
+    import torch
+    from safetensors.torch import save
+
+    return save(
+        {
+            "actor_mean.0.weight": torch.ones(4, 3),
+            "actor_mean.2.weight": torch.full((2, 4), last_layer),
+            "actor_log_std": torch.zeros(2),
+        }
+    )
+
+
+def test_a_zero_last_actor_layer_is_a_zero_residual(tmp_path):
+    exp_mod = load_experiment("resip_vs_korr")
+    assert exp_mod.residual_is_zero(_policy_folder(tmp_path / "zero", _korr_weights(0.0)))
+    assert not exp_mod.residual_is_zero(_policy_folder(tmp_path / "moved", _korr_weights(1e-6)))
+    with pytest.raises(ValueError, match="not a korr save"):
+        exp_mod.residual_is_zero(_policy_folder(tmp_path / "other", _empty()))
+
+
+def _empty() -> bytes:
+    import torch
+    from safetensors.torch import save
+
+    return save({"weight": torch.zeros(1)})
 
 
 def _policy_folder(path: Path, weights: bytes = b"w") -> Path:
@@ -151,7 +188,7 @@ def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, mo
     monkeypatch.setattr(exp_mod, "_run", _fake_eval(commands))
     runs, results = tmp_path / "runs", tmp_path / "results"
     base = _policy_folder(tmp_path / "base")
-    best = _policy_folder(runs / "resip" / "best" / "pretrained_model")
+    best = _policy_folder(runs / "resip" / "best" / "pretrained_model", _korr_weights(0.5))
     (runs / "resip" / "checkpoints" / "000089").mkdir(parents=True)
     (runs / "resip" / "checkpoints" / "last").symlink_to("000089")
     common = [f"--runs={runs}", f"--results={results}", f"--base={base}", "--n_episodes=10", "--chunk=4"]
@@ -192,8 +229,15 @@ def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, mo
     # A retrained best with a chunk left to do is refused: its chunks would pool with the old one's.
     (results / "eval" / "resip_low_wo.json").unlink()
     (results / "eval" / "chunks" / "resip_low_wo_500008.json").unlink()
-    _policy_folder(best, weights=b"other")
+    _policy_folder(best, weights=_korr_weights(0.25))
     with pytest.raises(SystemExit, match="not the policy whose chunks"):
         exp_mod.main(["evaluate", "--variants=resip", *common])
     with pytest.raises(SystemExit):
         exp_mod.main(["evaluate", "--variants=resip,kor", *common])
+
+    # A best with a zero residual (iteration 0) is the base: only the last checkpoint is evaluated.
+    shutil.rmtree(results)
+    _policy_folder(best, weights=_korr_weights(0.0))
+    commands.clear()
+    exp_mod.main(["evaluate", "--variants=resip", *common])
+    assert len(commands) == 4 * 3 + 2 * 3 and not any(f"--policy.path={best}" in c for c in commands)
