@@ -379,11 +379,11 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
         variant = name.removesuffix(FINAL)
         steps = "0" if name == "base" else f"{summaries[variant]['env_steps']:,}"
         cells = []
-        # A zero-residual best not evaluated on its own (policies_to_evaluate) shows the base's episodes.
+        # A zero-residual best is the base (policies_to_evaluate does not evaluate it): its row is the base's.
         best_is_base = name in summaries and summaries[name].get("best_is_base")
         same = "base" if best_is_base else name
         for r, d in SETTINGS:
-            cells.append(_cell(records.get((name, r, d)) or records.get((same, r, d))))
+            cells.append(_cell(records.get((same, r, d))))
             if (r, d) != ("med", True):
                 cells.append(_paper(variant, r, d) if name == variant else "")
         lines.append(f"| {_row_label(name, summaries)} | {steps} | " + " | ".join(cells) + " |")
