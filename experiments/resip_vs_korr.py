@@ -349,19 +349,24 @@ def plot_success(summaries: dict[str, dict[str, Any]], path: Path) -> None:
 
 
 def export_policy(exp: Experiment, variant: str) -> Path | None:
-    """The best residual as a portable korr save under policies/refined/<variant> (its base is recorded
-    relative to that folder, so a clone anywhere loads it)."""
+    """`variant`'s best residual as a portable korr save under policies/refined/<variant>, and its last as
+    policies/refined/<variant>_final (the base is recorded relative to the folder, so a clone anywhere
+    loads them). Returns the best's folder."""
     from lerobot_korr.policy.modeling_korr import KORRPolicy
 
     if not best_policy(exp, variant).exists():
         return None
-    target = exp.policies / variant
-    tmp = target.with_name(f".tmp-{variant}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    KORRPolicy.from_pretrained(best_policy(exp, variant)).save_pretrained(tmp)
-    shutil.rmtree(target, ignore_errors=True)
-    tmp.rename(target)
-    return target
+    sources = {variant: best_policy(exp, variant), variant + FINAL: final_policy(exp, variant)}
+    for name, source in sources.items():
+        if not source.exists():
+            continue
+        target = exp.policies / name
+        tmp = target.with_name(f".tmp-{name}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        KORRPolicy.from_pretrained(source).save_pretrained(tmp)
+        shutil.rmtree(target, ignore_errors=True)
+        tmp.rename(target)
+    return exp.policies / variant
 
 
 def _table(names: list[str], variants: list[str], records: dict, summaries: dict) -> str:
@@ -443,14 +448,16 @@ def _pair(values: list[float] | None, fmt: str) -> str:
 
 
 def prediction_error(exp: Experiment, variants: list[str]) -> dict[str, Any] | None:
-    with_dynamics = [v for v in variants if v != "resip" and best_policy(exp, v).exists()]
+    """Fig. 4b: the dynamics model of each variant's last checkpoint, the one trained longest (a best
+    picked on success may be the untrained iteration 0), on held-out rollouts of the first of them."""
+    with_dynamics = [v for v in variants if v != "resip" and final_policy(exp, v).exists()]
     if not with_dynamics:
         return None
     out = exp.results / "prediction_error.json"
     _run(
         [
             str(BIN / "lerobot-korr-prediction-error"),
-            "--policies=[" + ",".join(shown(best_policy(exp, v)) for v in with_dynamics) + "]",
+            "--policies=[" + ",".join(shown(final_policy(exp, v)) for v in with_dynamics) + "]",
             "--env.task=one_leg",
             "--env.randomness=low",
             "--seed=300000",
@@ -515,7 +522,13 @@ def report(exp: Experiment, variants: list[str]) -> None:
         ],
         "training": summaries,
         "prediction_error": prediction_error(exp, variants),
-        "exported_policies": {v: shown(p) for v in variants if (p := export_policy(exp, v)) is not None},
+        "exported_policies": {
+            name: shown(exp.policies / name)
+            for v in variants
+            if export_policy(exp, v) is not None
+            for name in (v, v + FINAL)
+            if (exp.policies / name).exists()
+        },
         "paper": {k: {str(kk): vv for kk, vv in v.items()} for k, v in PAPER.items()},
         "git_revision": git_revision(REPO),
         "machine": machine_description(),

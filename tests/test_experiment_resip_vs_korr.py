@@ -109,6 +109,11 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
     shutil.rmtree(base)
     loaded = KORRPolicy.from_pretrained(moved / "policies" / "korr")
     assert loaded.config.dynamics == "koopman"
+    # The last checkpoint too: the residual the whole budget trained (the best here is iteration 0's).
+    last = KORRPolicy.from_pretrained(moved / "policies" / "korr_final")
+    assert not exp_mod.residual_is_zero(moved / "policies" / "korr_final")
+    assert last.config.dynamics == "koopman" and set(summary["exported_policies"]) >= {"korr", "korr_final"}
+    assert summary["prediction_error"]["models"][0]["policy"].endswith("checkpoints/000002/pretrained_model")
 
 
 def _korr_weights(last_layer: float) -> bytes:
