@@ -80,12 +80,20 @@ def main(argv: list[str] | None = None) -> int:
         "--env.episode_length", dest="episode_length", type=int, default=None, help="default: the task's"
     )
     parser.add_argument("--output", type=Path, required=True)
+    # One thread: beside a training run on 2 cores, torch's default two threads cost more than they give.
+    parser.add_argument("--torch_num_threads", type=int, default=1)
     args = parser.parse_args(argv)
     if args.n_episodes < 1:
         parser.error(f"--n_episodes must be positive, got {args.n_episodes}")
+    import torch
+    from tqdm import tqdm
+
+    torch.set_num_threads(args.torch_num_threads)
     t0 = time.perf_counter()
+    paths = args.policies.split(",")
     policies = [
-        residual_size(p, args.seed, args.n_episodes, args.episode_length) for p in args.policies.split(",")
+        residual_size(p, args.seed, args.n_episodes, args.episode_length)
+        for p in tqdm(paths, desc="residual size", unit="policy")
     ]
     record = {
         "policies": policies,
