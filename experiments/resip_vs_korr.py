@@ -195,6 +195,12 @@ def residual_is_zero(policy: Path) -> bool:
     return not weights[f"{last}.weight"].any() and (bias is None or not bias.any())
 
 
+def best_is_base(exp: Experiment, variant: str) -> bool:
+    """Whether `variant` has a best checkpoint and its residual is exactly zero (it is the base)."""
+    best = best_policy(exp, variant)
+    return best.exists() and residual_is_zero(best)
+
+
 def policies_to_evaluate(exp: Experiment, variants: list[str]) -> dict[str, tuple[Path, list]]:
     """name -> (policy, settings): the base, and the last and the best policy of each variant whose
     training is done (a best found halfway may still change). A best whose residual is exactly zero (the
@@ -204,7 +210,7 @@ def policies_to_evaluate(exp: Experiment, variants: list[str]) -> dict[str, tupl
         done = trained_iterations(exp, variant)
         if done >= iterations_for(exp) and best_policy(exp, variant).exists():
             found[variant + FINAL] = (final_policy(exp, variant), FINAL_SETTINGS)
-            if residual_is_zero(best_policy(exp, variant)):
+            if best_is_base(exp, variant):
                 print(f"{variant}: its best has a zero residual (the base's episodes); not evaluated again")
             else:
                 found[variant] = (best_policy(exp, variant), SETTINGS)
@@ -506,7 +512,7 @@ def report(exp: Experiment, variants: list[str]) -> None:
     }
     summaries = {v: training_summary(exp, v) for v in variants}
     for v in variants:
-        summaries[v]["best_is_base"] = best_policy(exp, v).exists() and residual_is_zero(best_policy(exp, v))
+        summaries[v]["best_is_base"] = best_is_base(exp, v)
     sizes = residual_sizes(exp, variants)
     for v in variants:
         final = shown(final_policy(exp, v))
@@ -547,10 +553,10 @@ def status(exp: Experiment, variants: list[str]) -> None:
     for variant in variants:
         evaluated += [(variant + FINAL, FINAL_SETTINGS), (variant, SETTINGS)]
     for name, settings in evaluated:
-        best = best_policy(exp, name) if name in variants else None
+        is_base = name in variants and best_is_base(exp, name)
         for r, d in settings:
             p = record_path(exp, name, r, d)
-            if not p.exists() and best is not None and best.exists() and residual_is_zero(best):
+            if not p.exists() and is_base:
                 print(f"  eval {name} {r} {'w/' if d else 'w/o'}: the base's (its best has a zero residual)")
                 continue
             if p.exists():

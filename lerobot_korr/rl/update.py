@@ -200,10 +200,10 @@ def ppo_update(
     )
     # A free Koopman A is unconstrained: its spectral radius says whether the latent rollout z' = A z + B a
     # can blow up over several steps (the stable parameterization keeps it <= 1).
-    operator = getattr(getattr(policy, "dynamics", None), "operator", None)
+    dynamics = getattr(policy, "dynamics", None)
+    operator = getattr(dynamics, "operator", None)
     if operator is not None:
         stats["dynamics/spectral_radius_a"] = operator.spectral_radius()
-    dynamics = getattr(policy, "dynamics", None)
     if dynamics is not None and any(True for _ in dynamics.parameters()):  # not ResiP's NoDynamics
         stats["dynamics/relative_error"] = dynamics_relative_error(policy, buffer, dist)
     return stats
