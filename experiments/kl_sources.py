@@ -69,14 +69,9 @@ def _restored_trainer(source: Path, workdir: Path, make_env: Any = None) -> Any:
 def _collect(trainer: Any) -> Any:
     from tqdm import tqdm
 
-    from lerobot_korr.rl.buffer import RolloutBuffer
-
     cfg = trainer.cfg
-    state_dim, action_dim = trainer._dims()
-    buffer = RolloutBuffer(
-        cfg.steps_per_iteration, trainer.num_envs, state_dim, action_dim, device=trainer.device
-    )
-    trainer.collector.reset(seed=trainer._reset_seed(trainer.iteration))
+    buffer = trainer.new_buffer()
+    trainer.collector.reset(seed=trainer.reset_seed(trainer.iteration))
     with tqdm(total=cfg.batch_size, unit="step", desc=f"rollout of iteration {trainer.iteration + 1}") as bar:
         trainer.collector.collect(buffer, on_step=bar.update)
     return buffer

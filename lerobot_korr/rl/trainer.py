@@ -289,7 +289,7 @@ class Trainer:
             cfg.ppo.gae_lambda,
             self.reward_normalizer,
         )
-        obs = self.collector.reset(seed=self._reset_seed(0))
+        obs = self.collector.reset(seed=self.reset_seed(0))
         check_env_spaces(self.vec_env, obs, self.policy)
         self._eval_envs: dict[str, tuple[Any, int]] = {}
 
@@ -322,7 +322,8 @@ class Trainer:
             "Resuming from %s (iteration %d, %d env steps)", resume.checkpoint, self.iteration, self.env_steps
         )
 
-    def _reset_seed(self, iteration: int) -> int:
+    def reset_seed(self, iteration: int) -> int:
+        """The seed this rank's envs reset with at the start of `iteration` (0-based)."""
         # Env k of the whole run resets with seed + iteration * num_envs + k, whichever rank steps it.
         return self.cfg.seed + iteration * self.cfg.num_envs + self.env_offset
 
@@ -443,16 +444,7 @@ class Trainer:
         interrupted = False
         with self.stop.installed():
             self.setup()
-            state_dim, action_dim = self._dims()
-            self.buffer = RolloutBuffer(
-                cfg.steps_per_iteration,
-                self.num_envs,
-                state_dim,
-                action_dim,
-                device=self.device,
-                env_offset=self.env_offset,
-                total_envs=cfg.num_envs,
-            )
+            self.buffer = self.new_buffer()
             progress = tqdm(
                 total=cfg.num_iterations * cfg.batch_size,
                 initial=self.env_steps,
@@ -524,6 +516,19 @@ class Trainer:
             rows=list(self.metrics.rows) if self.metrics is not None else [],
         )
 
+    def new_buffer(self) -> RolloutBuffer:
+        """An empty rollout buffer shaped for one iteration of this rank's envs (after `setup`)."""
+        state_dim, action_dim = self._dims()
+        return RolloutBuffer(
+            self.cfg.steps_per_iteration,
+            self.num_envs,
+            state_dim,
+            action_dim,
+            device=self.device,
+            env_offset=self.env_offset,
+            total_envs=self.cfg.num_envs,
+        )
+
     def _dims(self) -> tuple[int, int]:
         # From the state mapping and the base's action feature, not from a base inference: that would draw
         # diffusion noise from the RNG just restored on resume.
@@ -545,7 +550,7 @@ class Trainer:
 
         # Rollout: the frozen base proposes, the residual corrects, every env every step.
         if cfg.reset_envs_each_iteration or self.collector.needs_reset:
-            self.collector.reset(seed=self._reset_seed(self.iteration))
+            self.collector.reset(seed=self.reset_seed(self.iteration))
         t0 = time.perf_counter()
         with self.dist.together("rollout"):
             stats = self.collector.collect(
