@@ -37,9 +37,12 @@ class KORRConfig(PreTrainedConfig):
             "mlp" (ResiP + non-linear dynamics: a 2-layer MLP predicts x', the actor sees it).
         obs_lift_dim: dimension of the Koopman observable space g(x).
         lift_hidden_dims: hidden widths of the lift MLP g.
-        koopman_operator: "free" (an unconstrained matrix A, as in the official code) or "stable"
-            (A = W * min(1, rho / ||W||_2), so the spectral radius of A is at most
-            `koopman_max_spectral_norm`).
+        koopman_operator: "stable" (A = W * min(1, rho / ||W||_2), so the spectral radius of A is at most
+            `koopman_max_spectral_norm`) or "free" (an unconstrained matrix A, as in the official code).
+            "stable" is the default because of what the two did on one_leg (README, "Results"): on
+            held-out rollouts the free A's one-step error was 22.5 times its targets' variance after
+            1M env steps (chained predictions grew ~255x a step), the stable A's 0.07 after 168k; and
+            the free A's input scale stopped most of its early PPO updates after 2 of 50 epochs.
         koopman_init_std: std of the N(0, std^2) initialization of A (or W) and B. The official code uses 1.
         mlp_dynamics_hidden_dim: hidden width of the "mlp" dynamics model.
         detach_dynamics_from_rl: True is the paper's "w/o bkp" ablation: RL gradients do not reach the
@@ -70,7 +73,7 @@ class KORRConfig(PreTrainedConfig):
     dynamics: str = "koopman"
     obs_lift_dim: int = 256
     lift_hidden_dims: tuple[int, ...] = (256,)
-    koopman_operator: str = "free"
+    koopman_operator: str = "stable"
     koopman_init_std: float = 1.0
     koopman_max_spectral_norm: float = 1.0
     mlp_dynamics_hidden_dim: int = 256

@@ -46,7 +46,7 @@ class KoopmanOperator(nn.Module):
         self,
         lift_dim: int,
         action_dim: int,
-        parameterization: str = "free",
+        parameterization: str = "stable",
         init_std: float = 1.0,
         max_spectral_norm: float = 1.0,
     ) -> None:
@@ -97,7 +97,7 @@ class KoopmanDynamics(nn.Module):
         action_dim: int,
         lift_dim: int,
         hidden_dims: tuple[int, ...] = (256,),
-        parameterization: str = "free",
+        parameterization: str = "stable",
         init_std: float = 1.0,
         max_spectral_norm: float = 1.0,
     ) -> None:
