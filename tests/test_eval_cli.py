@@ -24,7 +24,7 @@ def test_wilson_interval_matches_worked_values() -> None:
         wilson_interval(4, 3)
 
 
-def _record(seed: int, outcomes: list[bool], randomness: str = "low") -> dict:
+def _record(seed: int, outcomes: list[bool], randomness: str = "low", cpu: str = "x") -> dict:
     return {
         "policy": "p",
         "task": "one_leg",
@@ -37,7 +37,7 @@ def _record(seed: int, outcomes: list[bool], randomness: str = "low") -> dict:
         "wall_s": 2.0,
         "command": f"eval --seed={seed}",
         "git_revision": f"rev{seed}",
-        "machine": {"cpu": "x"},
+        "machine": {"cpu": cpu},
         "episode_success": outcomes,
         "episode_length": [5] * len(outcomes),
         "episode_return": [1.0 * o for o in outcomes],
@@ -50,6 +50,9 @@ def test_pooled_record_joins_consecutive_chunks_and_refuses_others() -> None:
     assert pooled["ci95"] == list(wilson_interval(2, 5))
     assert pooled["episode_success"] == [True, False, False, False, True]
     assert pooled["commands"] == ["eval --seed=10", "eval --seed=13"] and pooled["wall_s"] == 4.0
+    assert pooled["machines"] == [{"cpu": "x"}]
+    mixed = [_record(10, [True], cpu="a"), _record(11, [True], cpu="b"), _record(12, [False], cpu="a")]
+    assert pooled_record(mixed)["machines"] == [{"cpu": "a"}, {"cpu": "b"}]
     with pytest.raises(ValueError, match="consecutive seeds"):
         pooled_record([_record(10, [True]), _record(12, [True])])
     with pytest.raises(ValueError, match="differ in randomness"):

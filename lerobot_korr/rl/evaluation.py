@@ -83,7 +83,8 @@ EPISODE_FIELDS = ("episode_success", "episode_length", "episode_return")
 
 def pooled_record(records: list[dict[str, Any]]) -> dict[str, Any]:
     """`lerobot-korr-eval` records of one policy and setting on consecutive seed ranges, as one record: the
-    episodes in seed order, the success and its Wilson interval over all of them, every command."""
+    episodes in seed order, the success and its Wilson interval over all of them, every command and
+    every distinct machine."""
     if not records:
         raise ValueError("pooling needs at least one record")
     records = sorted(records, key=lambda r: r["seeds"][0])
@@ -97,6 +98,7 @@ def pooled_record(records: list[dict[str, Any]]) -> dict[str, Any]:
     n = sum(r["episodes"] for r in records)
     k = sum(r["successes"] for r in records)
     low, high = wilson_interval(k, n)
+    machines = [r["machine"] for r in records]
     return {
         **{key: records[0][key] for key in keys},
         "success": k / n,
@@ -108,7 +110,9 @@ def pooled_record(records: list[dict[str, Any]]) -> dict[str, Any]:
         "wall_s": round(sum(r["wall_s"] for r in records), 1),
         "commands": [r["command"] for r in records],
         "git_revisions": sorted({r["git_revision"] for r in records}),
-        "machine": records[0]["machine"],
+        # Chunks of one setting can run on different machines across sessions; the summed wall time
+        # is theirs together.
+        "machines": [m for i, m in enumerate(machines) if m not in machines[:i]],
         **{name: [v for r in records for v in r[name]] for name in EPISODE_FIELDS},
     }
 
