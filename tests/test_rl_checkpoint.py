@@ -3,6 +3,8 @@
 import errno
 import os
 import random
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,7 @@ from lerobot_korr.rl.checkpoint import (
     check_writable,
     last_checkpoint,
     load_training_state,
+    lock_run_dir,
     prune_checkpoints,
     rng_state,
     save_training_state,
@@ -104,3 +107,28 @@ def test_corrupt_training_state_is_a_clear_error(tmp_path):
     (tmp_path / "training_state.pt").write_bytes(b"garbage")
     with pytest.raises(CheckpointError, match="cannot read the training state"):
         load_training_state(tmp_path)
+
+
+def test_run_dir_lock_refuses_a_second_holder_until_the_first_process_ends(tmp_path):
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from lerobot_korr.rl.checkpoint import lock_run_dir; "
+            f"lock = lock_run_dir({str(tmp_path)!r}); print('locked', flush=True); time.sleep(120)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(CheckpointError, match=f"in use by another trainer \\(pid {holder.pid} holds"):
+            lock_run_dir(tmp_path)
+    finally:
+        holder.kill()
+        holder.wait()
+    # The kernel released the dead process's lock: no stale lock to clean up by hand.
+    lock = lock_run_dir(tmp_path)
+    assert (tmp_path / ".trainer.lock").read_text() == f"{os.getpid()}\n"
+    lock.close()
+    lock_run_dir(tmp_path).close()

@@ -15,7 +15,7 @@ from rl_fixtures import PointVecEnv, make_point_env, make_tiny_base, metric_rows
 from safetensors.torch import load_file
 
 from lerobot_korr.rl import trainer as trainer_mod
-from lerobot_korr.rl.checkpoint import CheckpointError, last_checkpoint, load_training_state
+from lerobot_korr.rl.checkpoint import CheckpointError, last_checkpoint, load_training_state, lock_run_dir
 from lerobot_korr.rl.features import FeatureMismatchError
 from lerobot_korr.rl.rollout import NonFiniteError
 from lerobot_korr.rl.trainer import train
@@ -160,6 +160,25 @@ def test_resume_refuses_another_config_and_loses_nothing(tmp_path, base_dir):
     # Run-control fields (a longer run, checkpoint spacing, threads) may change.
     ok = train_config(tmp_path, base_dir, num_iterations=2, resume=True, save_freq=5, torch_num_threads=1)
     assert train(ok, make_env=make_point_env).iterations == 2
+
+
+def test_resume_while_the_run_is_still_training_is_refused(tmp_path, base_dir):
+    train(train_config(tmp_path, base_dir, num_iterations=1), make_env=make_point_env)
+    run = tmp_path / "run"
+    before = _files(run)
+    running = lock_run_dir(run)  # what the first trainer holds while it trains
+    try:
+        with pytest.raises(CheckpointError, match="in use by another trainer"):
+            train(train_config(tmp_path, base_dir, num_iterations=2, resume=True), make_env=make_point_env)
+        assert _files(run) == before
+    finally:
+        running.close()
+    assert (
+        train(
+            train_config(tmp_path, base_dir, num_iterations=2, resume=True), make_env=make_point_env
+        ).iterations
+        == 2
+    )
 
 
 def test_resume_without_checkpoint_and_existing_dir_without_resume(tmp_path, base_dir):

@@ -6,6 +6,7 @@ Layout of a run directory::
     <output_dir>/checkpoints/<iteration:06d>/training_state/     training_state.pt, training_state.json
     <output_dir>/checkpoints/last -> <iteration:06d>             (a relative symlink, like lerobot-train)
     <output_dir>/best/pretrained_model/, best/eval_info.json      the best policy by eval success
+    <output_dir>/.trainer.lock                                    held (flock) by the trainer writing here
 
 A checkpoint is written into a temporary sibling directory, flushed to disk, and renamed into place with
 `os.replace`; the `last` link is swapped the same way. A failure (disk full, permissions) removes the
@@ -20,6 +21,7 @@ normalizer's per-env returns of all ranks in env order, so its layout is that of
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import pickle
@@ -28,7 +30,7 @@ import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import torch
@@ -38,6 +40,7 @@ LAST_LINK = "last"
 BEST_DIR = "best"
 PRETRAINED_DIR = "pretrained_model"
 TRAINING_STATE_DIR = "training_state"
+RUN_LOCK_NAME = ".trainer.lock"
 TRAINING_STATE_FILE = "training_state.pt"
 TRAINING_META_FILE = "training_state.json"
 
@@ -157,6 +160,32 @@ def check_writable(output_dir: Path) -> None:
         os.unlink(probe)
     except OSError as e:
         raise CheckpointError(f"output_dir {output_dir} is not writable: {e}") from e
+
+
+def lock_run_dir(output_dir: Path) -> IO[str]:
+    """An exclusive lock on the run directory, held while the returned file stays open.
+
+    Two trainers in one directory (a `--resume` started while the run still runs) would interleave their
+    checkpoints, `last` links and metrics rows; the second is refused before it reads or writes anything.
+    The kernel drops an flock when its process dies, so a killed run leaves no stale lock behind.
+    """
+    path = Path(output_dir) / RUN_LOCK_NAME
+    handle = open(path, "a+")  # kept open by the caller: closing it releases the lock
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "unknown"
+        handle.close()
+        raise CheckpointError(
+            f"{output_dir} is in use by another trainer (pid {holder} holds {path}). Wait for it to end "
+            "or stop it (Ctrl-C or SIGTERM saves a checkpoint) before resuming, or use another --output_dir."
+        ) from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"{os.getpid()}\n")
+    handle.flush()
+    return handle
 
 
 def rng_state(generator: torch.Generator | None = None) -> dict[str, Any]:

@@ -18,6 +18,8 @@ from lerobot import envs
 from lerobot.configs.default import WandBConfig
 from lerobot.configs.policies import PreTrainedConfig
 
+from lerobot_korr.rl.checkpoint import RUN_LOCK_NAME
+
 TRAIN_CONFIG_NAME = "train_config.json"
 
 # Fields a resumed run may change: where and how the run executes, and how far it goes. Every other field
@@ -255,7 +257,12 @@ class KORRTrainConfig:
     def check_output_dir(self) -> None:
         """Refuse to start a new run in a non-empty `output_dir` (only the process that writes it checks)."""
         assert self.output_dir is not None, "call validate() first"
-        if not self.resume and self.output_dir.is_dir() and any(self.output_dir.iterdir()):
+        # The trainers' lock file alone is left by a refused or finished-before-writing run: not a run.
+        if (
+            not self.resume
+            and self.output_dir.is_dir()
+            and any(p.name != RUN_LOCK_NAME for p in self.output_dir.iterdir())
+        ):
             raise FileExistsError(
                 f"Output directory {self.output_dir} already exists and resume is False. "
                 "Pass --resume=true to continue that run, or choose another --output_dir."

@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import torch
 from tqdm import tqdm
@@ -27,6 +27,7 @@ from lerobot_korr.rl.checkpoint import (
     check_writable,
     last_checkpoint,
     load_training_state,
+    lock_run_dir,
     prune_checkpoints,
     rng_state,
     save_training_state,
@@ -194,6 +195,7 @@ class Trainer:
         self.best_success = -math.inf
         self.best_iteration: int | None = None
         self._envs: list[Any] = []
+        self._run_lock: IO[str] | None = None
 
     # -- setup --------------------------------------------------------------------------------------------
 
@@ -225,14 +227,24 @@ class Trainer:
         return ckpt
 
     def _open_run_dir(self) -> ResumePoint | None:
-        """Check the run directory and read the checkpoint to resume from (rank 0's job)."""
+        """Check and lock the run directory and read the checkpoint to resume from (rank 0's job)."""
         self.cfg.check_output_dir()
         check_writable(self.output_dir)
-        ckpt = self._resume_source()
-        if ckpt is None:
-            return None
-        state, meta = load_training_state(ckpt / TRAINING_STATE_DIR)
-        return ResumePoint(ckpt, state, meta)
+        self._run_lock = lock_run_dir(self.output_dir)
+        try:
+            ckpt = self._resume_source()
+            if ckpt is None:
+                return None
+            state, meta = load_training_state(ckpt / TRAINING_STATE_DIR)
+            return ResumePoint(ckpt, state, meta)
+        except BaseException:
+            self._release_run_dir()
+            raise
+
+    def _release_run_dir(self) -> None:
+        if self._run_lock is not None:
+            self._run_lock.close()
+            self._run_lock = None
 
     def setup(self) -> None:
         cfg, dist = self.cfg, self.dist
@@ -332,6 +344,7 @@ class Trainer:
             with contextlib.suppress(Exception):
                 env.close()
         self._envs.clear()
+        self._release_run_dir()
 
     # -- evaluation ---------------------------------------------------------------------------------------
 
