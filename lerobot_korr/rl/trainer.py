@@ -231,15 +231,11 @@ class Trainer:
         self.cfg.check_output_dir()
         check_writable(self.output_dir)
         self._run_lock = lock_run_dir(self.output_dir)
-        try:
-            ckpt = self._resume_source()
-            if ckpt is None:
-                return None
-            state, meta = load_training_state(ckpt / TRAINING_STATE_DIR)
-            return ResumePoint(ckpt, state, meta)
-        except BaseException:
-            self._release_run_dir()
-            raise
+        ckpt = self._resume_source()
+        if ckpt is None:
+            return None
+        state, meta = load_training_state(ckpt / TRAINING_STATE_DIR)
+        return ResumePoint(ckpt, state, meta)
 
     def _release_run_dir(self) -> None:
         if self._run_lock is not None:
@@ -456,7 +452,11 @@ class Trainer:
         cfg = self.cfg
         interrupted = False
         with self.stop.installed():
-            self.setup()
+            try:
+                self.setup()
+            except BaseException:
+                self.close()  # a refused or failed setup: its envs and the run directory's lock
+                raise
             self.buffer = self.new_buffer()
             progress = tqdm(
                 total=cfg.num_iterations * cfg.batch_size,
