@@ -299,7 +299,8 @@ def test_checkpoint_is_what_lerobot_train_writes(dataset_root: Path, tmp_path: P
 
 
 def test_sigterm_saves_a_checkpoint_that_resumes(dataset_root: Path, tmp_path: Path) -> None:
-    """A run ended by SIGTERM (or a background run's ignored-SIGINT Ctrl-C) saves where it stopped."""
+    """A run ended by SIGTERM (or a background run's ignored-SIGINT Ctrl-C) saves where it stopped; a
+    second trainer on its directory meanwhile is refused."""
     import signal
     import time
 
@@ -315,13 +316,20 @@ def test_sigterm_saves_a_checkpoint_that_resumes(dataset_root: Path, tmp_path: P
         "--log_freq=1",
         f"--output_dir={out}",
     ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    log = tmp_path / "stderr.log"  # a file, not a pipe: an unread pipe fills and stalls the run
+    with log.open("w") as stderr:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
     metrics = out / "metrics.jsonl"
     deadline = time.monotonic() + 300
     while not (metrics.exists() and metrics.read_text().count("\n") >= 3):
-        assert proc.poll() is None, proc.stderr.read()[-2000:]
+        assert proc.poll() is None, log.read_text()[-2000:]
         assert time.monotonic() < deadline, "training never started"
         time.sleep(0.5)
+    # A resume started while the run still trains is refused by the run lock, before it touches anything.
+    second = subprocess.run([*cmd, "--resume=true"], capture_output=True, text=True, timeout=300)
+    assert second.returncode == 1
+    assert f"in use by another trainer (pid {proc.pid}" in second.stderr
+    assert proc.poll() is None  # the first run trains on
     proc.send_signal(signal.SIGTERM)
     proc.wait(timeout=120)
     last = out / "checkpoints/last"

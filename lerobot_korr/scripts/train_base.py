@@ -41,6 +41,7 @@ from tqdm import tqdm
 from lerobot_korr.imitation.ema import EMA
 from lerobot_korr.imitation.frames import EpochSampler, InMemoryFrames
 from lerobot_korr.imitation.stats import floor_min_max_range
+from lerobot_korr.rl.checkpoint import RUN_LOCK_NAME, CheckpointError, lock_run_dir
 
 CHECKPOINTS = "checkpoints"
 PRETRAINED = "pretrained_model"
@@ -206,7 +207,7 @@ class BaseTrainer:
             if saved.get("steps") != self.cfg.steps:
                 _write_atomically(record, json.dumps(now, indent=2))
             self._record_legs(out, first_total=saved.get("steps"), resumed_at=done)
-        elif out.exists() and any(out.iterdir()):
+        elif out.exists() and any(p.name != RUN_LOCK_NAME for p in out.iterdir()):
             raise FileExistsError(
                 f"{out} already holds files; pass --resume=true to continue that run, "
                 "or choose a new --output_dir"
@@ -368,6 +369,19 @@ def _interrupt(signum: int, frame) -> None:
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
+def train(cfg: TrainBaseConfig) -> Path | None:
+    """Build the trainer and run it while holding `output_dir`'s run lock: a second trainer on the same
+    directory (a `--resume=true` started while the run still trains) is refused before it reads or writes
+    anything, instead of interleaving its checkpoints and metrics with the first one's."""
+    out = Path(cfg.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    lock = lock_run_dir(out)
+    try:
+        return BaseTrainer(cfg).run()
+    finally:
+        lock.close()
+
+
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     # A run started in the background ignores SIGINT, and session ends send SIGTERM: both save and stop.
@@ -376,8 +390,11 @@ def main() -> None:
     import lerobot_korr  # noqa: F401 - registers the furniture env and korr policy with LeRobot
 
     cfg = draccus.parse(config_class=TrainBaseConfig)
-    trainer = BaseTrainer(cfg)
-    path = trainer.run()
+    try:
+        path = train(cfg)
+    except (CheckpointError, FileExistsError) as e:  # a busy or occupied output_dir: the message says why
+        logging.error("%s: %s", type(e).__name__, e)
+        raise SystemExit(1) from None
     if path is not None:
         print(f"checkpoint: {path / PRETRAINED}")
 
