@@ -2,7 +2,7 @@
 on one_leg low with disturbance, so a reader sees what the residual changes.
 
     python experiments/side_by_side_video.py --left=policies/dp_one_leg_low \\
-        --right=policies/refined/korr_final --seed=500003 --disturbance --output=docs/base_vs_korr.gif
+        --right=policies/refined/korr_stable_final --seed=500003 --disturbance --output=docs/base_vs_korr.gif
 
 Both episodes start from the same seed and draw the base's diffusion noise from the same torch seed, so
 the initial scene and the first chunks agree until the residual (or a diverging state) makes them differ.
@@ -80,8 +80,9 @@ def main(argv: list[str] | None = None) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--left", default="policies/dp_one_leg_low")
-    # The last checkpoint: the residual trained for the whole budget (the best may be iteration 0's zero).
-    parser.add_argument("--right", default="policies/refined/korr_final")
+    # The last checkpoint of the default operator (stable A): the residual trained for the whole budget
+    # (the best may be iteration 0's zero residual, the base itself).
+    parser.add_argument("--right", default="policies/refined/korr_stable_final")
     parser.add_argument("--left_label", default="DP base")
     parser.add_argument("--right_label", default="DP + KORR residual")
     parser.add_argument("--task", default="one_leg")
