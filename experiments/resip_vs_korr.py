@@ -436,6 +436,62 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
     return "\n".join(lines) + "\n"
 
 
+def paired_comparisons(names: list[str], records: dict) -> list[dict[str, Any]]:
+    """Every evaluated policy against the base, and each dynamics variant's last checkpoint against
+    ResiP's, in each setting both were evaluated in: the same seeds, episode by episode."""
+    from lerobot_korr.rl.evaluation import paired_comparison
+
+    pairs = [(name, "base") for name in names if name != "base"]
+    resip_last = "resip" + FINAL
+    pairs += [(name, resip_last) for name in names if name.endswith(FINAL) and name != resip_last]
+    found = []
+    for policy, against in pairs:
+        for r, d in SETTINGS:
+            if (policy, r, d) in records and (against, r, d) in records:
+                counts = paired_comparison(records[(policy, r, d)], records[(against, r, d)])
+                found.append(
+                    {
+                        "policy": policy,
+                        "against": against,
+                        "randomness": r,
+                        "disturbance": d,
+                        "episodes": counts["episodes"],
+                        "both": counts["both"],
+                        "only_policy": counts["only_first"],
+                        "only_against": counts["only_second"],
+                        "neither": counts["neither"],
+                        "mcnemar_exact_p": counts["mcnemar_exact_p"],
+                    }
+                )
+    return found
+
+
+def _paired_table(comparisons: list[dict[str, Any]], summaries: dict) -> str:
+    lines = [
+        "",
+        "## Paired on the same seeds",
+        "",
+        "Episode by episode on the same seeds: won by both, by the policy only, by the one it is compared",
+        "with only, and the exact two-sided McNemar p-value (a binomial test on the episodes only one won).",
+        "Settings where neither policy won an episode are left out (in summary.json, p = 1). The base",
+        "samples its diffusion noise per episode, so even a zero residual wins another set of episodes",
+        "than the base does: a row of a zero-residual best against the base shows that noise.",
+        "",
+        "| policy | against | setting | both | policy only | against only | neither | p |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for c in comparisons:
+        if c["only_policy"] + c["only_against"] + c["both"] == 0:
+            continue
+        setting = f"{c['randomness']} {'w/' if c['disturbance'] else 'w/o'}"
+        lines.append(
+            f"| {_row_label(c['policy'], summaries)} | {_row_label(c['against'], summaries)} | {setting} "
+            f"| {c['both']} | {c['only_policy']} | {c['only_against']} | {c['neither']} "
+            f"| {c['mcnemar_exact_p']:.3g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _row_label(name: str, summaries: dict) -> str:
     variant = name.removesuffix(FINAL)
     if name == "base":
@@ -519,13 +575,16 @@ def report(exp: Experiment, variants: list[str]) -> None:
         summaries[v]["residual_size_last"] = next(
             (p for p in (sizes or {}).get("policies", []) if p["policy"] == final), None
         )
-    (exp.results / "tables.md").write_text(_table(names, variants, records, summaries))
+    comparisons = paired_comparisons(names, records)
+    tables = _table(names, variants, records, summaries) + _paired_table(comparisons, summaries)
+    (exp.results / "tables.md").write_text(tables)
     plot_success(summaries, exp.results / "success_vs_env_steps.png")
     summary = {
         "evaluations": [
             {"policy": name, **{k: v for k, v in rec.items() if not k.startswith("episode_")}}
             for (name, _, _), rec in records.items()
         ],
+        "paired_comparisons": comparisons,
         "training": summaries,
         "prediction_error": prediction_error(exp, variants),
         "exported_policies": {

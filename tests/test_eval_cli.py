@@ -9,7 +9,13 @@ import pytest
 from policy_fixtures import make_diffusion_base
 
 from lerobot_korr.envs.configs import FurnitureEnvConfig
-from lerobot_korr.rl.evaluation import git_revision, policy_fingerprint, pooled_record, wilson_interval
+from lerobot_korr.rl.evaluation import (
+    git_revision,
+    paired_comparison,
+    policy_fingerprint,
+    pooled_record,
+    wilson_interval,
+)
 from lerobot_korr.scripts.evaluate import EvalConfig, PolicyRef, evaluate_policy, load_policy
 
 
@@ -57,6 +63,27 @@ def test_pooled_record_joins_consecutive_chunks_and_refuses_others() -> None:
         pooled_record([_record(10, [True]), _record(12, [True])])
     with pytest.raises(ValueError, match="differ in randomness"):
         pooled_record([_record(10, [True]), _record(11, [True], randomness="med")])
+
+
+def test_paired_comparison_counts_episodes_and_gives_the_exact_mcnemar_p() -> None:
+    first = _record(10, [True, True, False, True, False, True, True, True])
+    second = _record(10, [True, False, False, False, False, False, False, True])
+    counts = paired_comparison(first, second)
+    assert (counts["both"], counts["only_first"], counts["only_second"], counts["neither"]) == (2, 4, 0, 2)
+    # 4 discordant episodes, all one way: p = 2 * (1/2)^4.
+    assert counts["mcnemar_exact_p"] == pytest.approx(0.125)
+    # Swapped, the counts swap and p stays; 1 against 1 (or none at all) gives p = 1.
+    assert paired_comparison(second, first)["only_second"] == 4
+    assert paired_comparison(second, first)["mcnemar_exact_p"] == pytest.approx(0.125)
+    assert paired_comparison(_record(10, [True, False]), _record(10, [False, True]))["mcnemar_exact_p"] == 1.0
+    assert paired_comparison(first, first)["mcnemar_exact_p"] == 1.0
+    # 24 against 9 (a committed pair of records): sum_{i<=9} C(33, i) / 2^32.
+    p = paired_comparison(_record(0, [True] * 24 + [False] * 9), _record(0, [False] * 24 + [True] * 9))
+    assert p["mcnemar_exact_p"] == pytest.approx(0.013531, abs=1e-6)
+    with pytest.raises(ValueError, match="differ in seeds"):
+        paired_comparison(_record(10, [True]), _record(11, [True]))
+    with pytest.raises(ValueError, match="differ in randomness"):
+        paired_comparison(_record(10, [True]), _record(10, [True], randomness="med"))
 
 
 def test_policy_fingerprint_changes_with_the_weights(tmp_path: Path) -> None:

@@ -90,6 +90,17 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
     assert best_row.split("|")[3] == base_row.split("|")[3]  # low w/o: the base's cell
     summary = json.loads((results / "summary.json").read_text())
     assert len(summary["evaluations"]) == 4 + 2 * 2 and summary["training"]["resip"]["best_is_base"]
+    # Each last checkpoint against the base (Table 1's two settings), and KORR's last against ResiP's.
+    pairs = {
+        (c["policy"], c["against"], c["randomness"], c["disturbance"]) for c in summary["paired_comparisons"]
+    }
+    assert pairs == {
+        *((name, "base", "low", d) for name in ("resip_final", "korr_final") for d in (False, True)),
+        ("korr_final", "resip_final", "low", False),
+        ("korr_final", "resip_final", "low", True),
+    }
+    assert all(c["episodes"] == 2 and 0 < c["mcnemar_exact_p"] <= 1 for c in summary["paired_comparisons"])
+    assert "## Paired on the same seeds" in table
     assert summary["training"]["korr"]["iterations"] == 2 and summary["training"]["korr"]["wall_s"] > 0
     assert summary["training"]["korr"]["rss_mb_first_last"] is not None
     peak_trainer, peak_workers = summary["training"]["korr"]["rss_mb_peak"]

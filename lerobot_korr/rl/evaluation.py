@@ -117,6 +117,35 @@ def pooled_record(records: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def paired_comparison(first: dict[str, Any], second: dict[str, Any]) -> dict[str, Any]:
+    """Two policies' records on the same episodes (task, setting and seeds), compared episode by episode:
+    the counts of episodes won by both, by one only and by neither, and the exact two-sided McNemar p-value
+    (a binomial test on the episodes only one of them won). Pairing the seeds makes a difference of a few
+    episodes testable where the two Wilson intervals overlap."""
+    for key in ("task", "randomness", "disturbance", "seeds"):
+        if first[key] != second[key]:
+            raise ValueError(
+                f"a paired comparison needs the same episodes; the records differ in {key}: "
+                f"{first[key]} vs {second[key]}"
+            )
+    a, b = first["episode_success"], second["episode_success"]
+    if len(a) != len(b) or len(a) != first["episodes"] or len(b) != second["episodes"]:
+        raise ValueError(f"the records' episode lists differ in length ({len(a)} vs {len(b)})")
+    only_first = sum(1 for x, y in zip(a, b, strict=True) if x and not y)
+    only_second = sum(1 for x, y in zip(a, b, strict=True) if y and not x)
+    discordant = only_first + only_second
+    tail = sum(math.comb(discordant, i) for i in range(min(only_first, only_second) + 1))
+    p_value = min(1.0, 2 * tail / 2**discordant) if discordant else 1.0
+    return {
+        "episodes": len(a),
+        "both": sum(1 for x, y in zip(a, b, strict=True) if x and y),
+        "only_first": only_first,
+        "only_second": only_second,
+        "neither": sum(1 for x, y in zip(a, b, strict=True) if not x and not y),
+        "mcnemar_exact_p": p_value,
+    }
+
+
 def machine_description() -> dict[str, Any]:
     cpu = platform.processor() or platform.machine()
     try:
