@@ -437,13 +437,14 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
 
 
 def paired_comparisons(names: list[str], records: dict) -> list[dict[str, Any]]:
-    """Every evaluated policy against the base, and each dynamics variant's last checkpoint against
-    ResiP's, in each setting both were evaluated in: the same seeds, episode by episode."""
+    """Every evaluated policy against the base, and the variants' last checkpoints against each other
+    (each against those trained before it, ResiP first), in each setting both were evaluated in: the
+    same seeds, episode by episode."""
     from lerobot_korr.rl.evaluation import paired_comparison
 
     pairs = [(name, "base") for name in names if name != "base"]
-    resip_last = "resip" + FINAL
-    pairs += [(name, resip_last) for name in names if name.endswith(FINAL) and name != resip_last]
+    lasts = [name for name in names if name.endswith(FINAL)]
+    pairs += [(later, earlier) for i, later in enumerate(lasts) for earlier in lasts[:i]]
     found = []
     for policy, against in pairs:
         for r, d in SETTINGS:

@@ -90,7 +90,7 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
     assert best_row.split("|")[3] == base_row.split("|")[3]  # low w/o: the base's cell
     summary = json.loads((results / "summary.json").read_text())
     assert len(summary["evaluations"]) == 4 + 2 * 2 and summary["training"]["resip"]["best_is_base"]
-    # Each last checkpoint against the base (Table 1's two settings), and KORR's last against ResiP's.
+    # Each last checkpoint against the base (Table 1's two settings), and the lasts against each other.
     pairs = {
         (c["policy"], c["against"], c["randomness"], c["disturbance"]) for c in summary["paired_comparisons"]
     }
