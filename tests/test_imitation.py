@@ -298,7 +298,7 @@ def test_checkpoint_is_what_lerobot_train_writes(dataset_root: Path, tmp_path: P
     assert train_cfg["dataset"]["repo_id"] == REPO_ID and train_cfg["steps"] == 2
 
 
-def test_sigterm_saves_a_checkpoint_that_resumes(dataset_root: Path, tmp_path: Path) -> None:
+def test_sigterm_saves_a_checkpoint_that_resumes(dataset_root: Path, tmp_path: Path, spawn) -> None:
     """A run ended by SIGTERM (or a background run's ignored-SIGINT Ctrl-C) saves where it stopped; a
     second trainer on its directory meanwhile is refused."""
     import signal
@@ -318,7 +318,7 @@ def test_sigterm_saves_a_checkpoint_that_resumes(dataset_root: Path, tmp_path: P
     ]
     log = tmp_path / "stderr.log"  # a file, not a pipe: an unread pipe fills and stalls the run
     with log.open("w") as stderr:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
+        proc = spawn(cmd, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
     metrics = out / "metrics.jsonl"
     deadline = time.monotonic() + 300
     while not (metrics.exists() and metrics.read_text().count("\n") >= 3):

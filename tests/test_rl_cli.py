@@ -83,7 +83,7 @@ def test_config_files_parse(path):
     assert cfg.policy.dynamics in ("koopman", "none", "mlp")
 
 
-def test_train_push_ctrl_c_resume_and_refused_shape_change(tmp_path, base_dir, hub):
+def test_train_push_ctrl_c_resume_and_refused_shape_change(tmp_path, base_dir, hub, spawn):
     full = tmp_path / "full"
     done = subprocess.run(
         _command(
@@ -130,7 +130,7 @@ def test_train_push_ctrl_c_resume_and_refused_shape_change(tmp_path, base_dir, h
 
     # Ctrl-C (SIGINT to the trainer) once the first checkpoint exists; the run must save and exit 130.
     killed = tmp_path / "killed"
-    proc = subprocess.Popen(
+    proc = spawn(
         _command(base_dir, killed, "--num_iterations=5", "--save_freq=1"),
         env=_env(),
         stdout=subprocess.DEVNULL,
@@ -183,13 +183,13 @@ def test_env_and_base_feature_mismatch_is_refused_naming_both(tmp_path):
     assert not (tmp_path / "run" / "checkpoints").exists()
 
 
-def test_sigterm_to_the_process_group_saves_and_stops_cleanly(tmp_path, base_dir):
+def test_sigterm_to_the_process_group_saves_and_stops_cleanly(tmp_path, base_dir, spawn):
     """`kill -- -<pgid>` (how a background run is stopped, and what a session's end sends) reaches the
     trainer and its env workers at once: the trainer still saves, closes its workers and exits 130."""
     import psutil
 
     run = tmp_path / "run"
-    proc = subprocess.Popen(
+    proc = spawn(
         _command(base_dir, run, "--num_iterations=200", "--save_freq=1", "--num_envs=4", "--num_workers=2"),
         env=_env(),
         stdout=subprocess.DEVNULL,
