@@ -370,9 +370,34 @@ def export_policy(exp: Experiment, variant: str) -> Path | None:
         tmp = target.with_name(f".tmp-{name}")
         shutil.rmtree(tmp, ignore_errors=True)
         KORRPolicy.from_pretrained(source).save_pretrained(tmp)
+        if same_save(tmp, target):
+            shutil.rmtree(tmp)  # keep the committed bytes: a report run again changes nothing
+            continue
         shutil.rmtree(target, ignore_errors=True)
         tmp.rename(target)
     return exp.policies / variant
+
+
+def same_save(new: Path, old: Path) -> bool:
+    """Whether two policy folders hold the same files with the same contents, reading each
+    model.safetensors for its tensors and metadata: safetensors writes its metadata in a varying order, so
+    the bytes of an equal save differ."""
+    import torch
+    from safetensors import safe_open
+
+    if not old.is_dir() or sorted(p.name for p in new.iterdir()) != sorted(p.name for p in old.iterdir()):
+        return False
+    for file in new.iterdir():
+        if file.name != "model.safetensors":
+            if file.read_bytes() != (old / file.name).read_bytes():
+                return False
+            continue
+        with safe_open(file, "pt") as a, safe_open(old / file.name, "pt") as b:
+            if a.metadata() != b.metadata() or sorted(a.keys()) != sorted(b.keys()):
+                return False
+            if not all(torch.equal(a.get_tensor(k), b.get_tensor(k)) for k in a.keys()):
+                return False
+    return True
 
 
 def _table(names: list[str], variants: list[str], records: dict, summaries: dict) -> str:

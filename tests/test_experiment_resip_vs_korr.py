@@ -111,6 +111,13 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
     for png in ("success_vs_env_steps.png", "prediction_error.png"):
         assert (results / png).read_bytes()[:4] == b"\x89PNG"
 
+    # Exported again (a report run twice), equal saves keep their bytes: safetensors orders its metadata
+    # anew on each save, and the committed files would otherwise change with every report.
+    exported = {p: p.read_bytes() for p in (tmp_path / "policies").rglob("*") if p.is_file()}
+    exp_mod.export_policy(exp_mod.Experiment(runs=runs, policies=tmp_path / "policies"), "korr")
+    assert {p: p.read_bytes() for p in (tmp_path / "policies").rglob("*") if p.is_file()} == exported
+    assert not exp_mod.same_save(tmp_path / "policies" / "korr", tmp_path / "policies" / "korr_final")
+
     # The exported policies are portable: moved with their base, they still load.
     from lerobot_korr.policy.modeling_korr import KORRPolicy
 
