@@ -327,9 +327,9 @@ def test_sigterm_saves_a_checkpoint_that_resumes(dataset_root: Path, tmp_path: P
         time.sleep(0.5)
     # A resume started while the run still trains is refused by the run lock, before it touches anything.
     second = subprocess.run([*cmd, "--resume=true"], capture_output=True, text=True, timeout=300)
-    assert second.returncode == 1
-    assert f"in use by another trainer (pid {proc.pid}" in second.stderr
-    assert proc.poll() is None  # the first run trains on
+    assert second.returncode == 1, second.stderr[-2000:]
+    assert f"in use by another trainer (pid {proc.pid}" in second.stderr, second.stderr[-2000:]
+    assert proc.poll() is None, log.read_text()[-2000:]  # the first run trains on
     proc.send_signal(signal.SIGTERM)
     proc.wait(timeout=120)
     last = out / "checkpoints/last"
