@@ -507,7 +507,7 @@ def _paired_table(comparisons: list[dict[str, Any]], summaries: dict) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for c in comparisons:
-        if c["only_policy"] + c["only_against"] + c["both"] == 0:
+        if c["neither"] == c["episodes"]:
             continue
         setting = f"{c['randomness']} {'w/' if c['disturbance'] else 'w/o'}"
         lines.append(

@@ -112,11 +112,11 @@ def _rank_pid(launcher: subprocess.Popen, rank: int) -> int | None:
     return None
 
 
-def test_update_over_two_ranks_is_the_single_process_update(tmp_path, base_dir):
+def test_update_over_two_ranks_is_the_single_process_update(tmp_path, base_dir, spawn):
     worker = [sys.executable, str(REPO / "tests" / "distributed_worker.py"), str(base_dir)]
     port = free_port()
     ranks = [
-        subprocess.Popen([*worker, str(tmp_path / "two")], env=_rank_env(r, port), stderr=subprocess.PIPE)
+        spawn([*worker, str(tmp_path / "two")], env=_rank_env(r, port), stderr=subprocess.PIPE)
         for r in (0, 1)
     ]
     single = subprocess.run([*worker, str(tmp_path / "one")], env=_env(), capture_output=True, timeout=240)
@@ -153,7 +153,7 @@ def test_update_over_two_ranks_is_the_single_process_update(tmp_path, base_dir):
     assert two[0]["episodes"] == one["episodes"] == [0.0, 1.0, 2.0, 3.0, 4.0]
 
 
-def test_killed_rank_ends_the_job_and_the_run_resumes_as_if_uninterrupted(tmp_path, base_dir):
+def test_killed_rank_ends_the_job_and_the_run_resumes_as_if_uninterrupted(tmp_path, base_dir, spawn):
     full, killed = tmp_path / "full", tmp_path / "killed"
     done = subprocess.run(
         [*_torchrun(free_port()), *_train_args(base_dir, full, "--num_iterations=5")],
@@ -172,12 +172,13 @@ def test_killed_rank_ends_the_job_and_the_run_resumes_as_if_uninterrupted(tmp_pa
     )
 
     # SIGKILL rank 1 once the first checkpoint exists, i.e. during iteration 2.
-    launcher = subprocess.Popen(
+    launcher = spawn(
         [*_accelerate_launch(free_port()), *_train_args(base_dir, killed, "--num_iterations=5")],
         env=_env(),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
+        start_new_session=True,  # a failed test's teardown then kills the ranks with their launcher
     )
     wait_for_checkpoint(killed, [launcher])
     victim = _rank_pid(launcher, 1)
@@ -274,30 +275,22 @@ def test_a_process_group_for_an_absent_gpu_is_refused_instead_of_training_alone(
 
 
 @pytest.mark.slow
-def test_a_hung_rank_is_named_after_the_timeout(tmp_path, base_dir):
+def test_a_hung_rank_is_named_after_the_timeout(tmp_path, base_dir, spawn):
     run = tmp_path / "run"
     args = _train_args(base_dir, run, "--num_iterations=50", "--distributed_timeout_s=5")
     port = free_port()
     command = [sys.executable, "-m", "lerobot_korr.scripts.train_ppo"]
     procs = [
-        subprocess.Popen([*command, *args], env=_rank_env(r, port), stderr=subprocess.PIPE, text=True)
-        for r in (0, 1)
+        spawn([*command, *args], env=_rank_env(r, port), stderr=subprocess.PIPE, text=True) for r in (0, 1)
     ]
-    try:
-        wait_for_checkpoint(run, procs)
-        procs[1].send_signal(signal.SIGSTOP)  # rank 1 hangs (as in a stuck env step)
-        t_stop = time.time()
-        _, stderr = procs[0].communicate(timeout=120)
-        assert procs[0].returncode == 1
-        # Bounded by the timeout (5 s) plus the time to report; rank 0 names the rank that fell behind.
-        assert time.time() - t_stop < 40
-        assert "Rank 1 stopped responding" in stderr and "Last sync point of each rank" in stderr, stderr[
-            -3000:
-        ]
-    finally:
-        for p in procs:
-            p.kill()
-            p.wait()
+    wait_for_checkpoint(run, procs)
+    procs[1].send_signal(signal.SIGSTOP)  # rank 1 hangs (as in a stuck env step); teardown kills it
+    t_stop = time.time()
+    _, stderr = procs[0].communicate(timeout=120)
+    assert procs[0].returncode == 1
+    # Bounded by the timeout (5 s) plus the time to report; rank 0 names the rank that fell behind.
+    assert time.time() - t_stop < 40
+    assert "Rank 1 stopped responding" in stderr and "Last sync point of each rank" in stderr, stderr[-3000:]
     assert last_checkpoint_is_loadable(run)
 
 
@@ -309,11 +302,11 @@ def last_checkpoint_is_loadable(run: Path) -> bool:
 
 
 @pytest.mark.slow
-def test_ctrl_c_stops_every_rank_at_the_same_step_and_the_run_resumes(tmp_path, base_dir):
+def test_ctrl_c_stops_every_rank_at_the_same_step_and_the_run_resumes(tmp_path, base_dir, spawn):
     run = tmp_path / "run"
     # Its own process group, like a terminal's foreground job: Ctrl-C reaches the launcher and every rank
     # (which then also get the launcher's forwarded SIGINT).
-    launcher = subprocess.Popen(
+    launcher = spawn(
         [*_accelerate_launch(free_port()), *_train_args(base_dir, run, "--num_iterations=40")],
         env=_env(),
         stdout=subprocess.DEVNULL,

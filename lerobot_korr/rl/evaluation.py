@@ -6,6 +6,7 @@ import math
 import os
 import platform
 import subprocess
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -131,17 +132,17 @@ def paired_comparison(first: dict[str, Any], second: dict[str, Any]) -> dict[str
     a, b = first["episode_success"], second["episode_success"]
     if len(a) != len(b) or len(a) != first["episodes"] or len(b) != second["episodes"]:
         raise ValueError(f"the records' episode lists differ in length ({len(a)} vs {len(b)})")
-    only_first = sum(1 for x, y in zip(a, b, strict=True) if x and not y)
-    only_second = sum(1 for x, y in zip(a, b, strict=True) if y and not x)
+    outcomes = Counter(zip(map(bool, a), map(bool, b), strict=True))
+    only_first, only_second = outcomes[True, False], outcomes[False, True]
     discordant = only_first + only_second
     tail = sum(math.comb(discordant, i) for i in range(min(only_first, only_second) + 1))
     p_value = min(1.0, 2 * tail / 2**discordant) if discordant else 1.0
     return {
         "episodes": len(a),
-        "both": sum(1 for x, y in zip(a, b, strict=True) if x and y),
+        "both": outcomes[True, True],
         "only_first": only_first,
         "only_second": only_second,
-        "neither": sum(1 for x, y in zip(a, b, strict=True) if not x and not y),
+        "neither": outcomes[False, False],
         "mcnemar_exact_p": p_value,
     }
 
