@@ -220,13 +220,13 @@ def test_killed_rank_ends_the_job_and_the_run_resumes_as_if_uninterrupted(tmp_pa
     assert [r["iteration"] for r in metric_rows(full)] == [0, 1, 2, 3, 4, 5, 6]
 
 
-def _launch_by_hand(args_of_rank: list[list[str]], timeout: float = 180) -> list[subprocess.CompletedProcess]:
+def _launch_by_hand(
+    spawn, args_of_rank: list[list[str]], timeout: float = 180
+) -> list[subprocess.CompletedProcess]:
     port = free_port()
     command = [sys.executable, "-m", "lerobot_korr.scripts.train_ppo"]
     procs = [
-        subprocess.Popen(
-            [*command, *args], env=_rank_env(rank, port), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-        )
+        spawn([*command, *args], env=_rank_env(rank, port), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         for rank, args in enumerate(args_of_rank)
     ]
     out = []
@@ -236,19 +236,20 @@ def _launch_by_hand(args_of_rank: list[list[str]], timeout: float = 180) -> list
     return out
 
 
-def test_num_envs_not_divisible_by_the_processes_is_refused_on_every_rank(tmp_path, base_dir):
+def test_num_envs_not_divisible_by_the_processes_is_refused_on_every_rank(tmp_path, base_dir, spawn):
     args = _train_args(base_dir, tmp_path / "run", "--num_envs=3", "--num_iterations=1")
-    for result in _launch_by_hand([args, args]):
+    for result in _launch_by_hand(spawn, [args, args]):
         assert result.returncode == 1
         assert "num_envs=3 is not divisible by the number of processes (2)" in result.stderr
         assert "Traceback" not in result.stderr
     assert not (tmp_path / "run").exists()
 
 
-def test_ranks_started_with_different_configs_are_refused_naming_the_field(tmp_path, base_dir):
+def test_ranks_started_with_different_configs_are_refused_naming_the_field(tmp_path, base_dir, spawn):
     run = tmp_path / "run"
     results = _launch_by_hand(
-        [_train_args(base_dir, run, "--num_iterations=2"), _train_args(base_dir, run, "--num_iterations=3")]
+        spawn,
+        [_train_args(base_dir, run, "--num_iterations=2"), _train_args(base_dir, run, "--num_iterations=3")],
     )
     for result in results:
         assert result.returncode == 1
@@ -258,14 +259,12 @@ def test_ranks_started_with_different_configs_are_refused_naming_the_field(tmp_p
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks a machine without a GPU")
-def test_a_process_group_for_an_absent_gpu_is_refused_instead_of_training_alone():
+def test_a_process_group_for_an_absent_gpu_is_refused_instead_of_training_alone(spawn):
     # (The CLI never gets here: LeRobot's policy config falls back to the CPU when CUDA is absent.)
     code = "from lerobot_korr.rl.distributed import Distributed; Distributed.from_environment('cuda', 20)"
     port = free_port()
     procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", code], env=_rank_env(r, port), stderr=subprocess.PIPE, text=True
-        )
+        spawn([sys.executable, "-c", code], env=_rank_env(r, port), stderr=subprocess.PIPE, text=True)
         for r in (0, 1)
     ]
     for p in procs:
