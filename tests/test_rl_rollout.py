@@ -110,9 +110,9 @@ def test_evaluation_uses_the_residual_mean(policy, monkeypatch):
     seen = []
     original = policy.get_action_and_value
 
-    def spy(x, a_base, residual=None, deterministic=False):
+    def spy(x, a_base, residual=None, deterministic=False, noise=None):
         seen.append(deterministic)
-        return original(x, a_base, residual=residual, deterministic=deterministic)
+        return original(x, a_base, residual=residual, deterministic=deterministic, noise=noise)
 
     monkeypatch.setattr(policy, "get_action_and_value", spy)
     evaluate(policy, PointVecEnv(PointEnvConfig(episode_length=2), 2), 2, 2, 0, "cpu", 3)

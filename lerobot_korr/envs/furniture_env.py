@@ -143,8 +143,11 @@ class FurnitureEnv(gym.Env):
             info["physics_unstable"] = True
             mujoco.mj_resetData(model, data)
             mujoco.mj_forward(model, data)
-        truncated = (self._steps >= self.episode_length) or unstable
-        return self._observation(), self.furniture_task.reward(success), success, truncated, info
+        # A diverged episode terminates as a failure: it is no time limit, and its reset state is no
+        # successor to bootstrap a value from.
+        terminated = success or unstable
+        truncated = (self._steps >= self.episode_length) and not unstable
+        return self._observation(), self.furniture_task.reward(success), terminated, truncated, info
 
     def _observation(self) -> dict[str, np.ndarray]:
         pos, rot = self.world.tcp_pose()

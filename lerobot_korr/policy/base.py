@@ -297,20 +297,43 @@ class FrozenBase(nn.Module):
     `preprocessor` / `postprocessor` the processors saved with it.
     """
 
-    def __init__(self, directory: Path, device: str, num_inference_steps: int | None = None) -> None:
+    def __init__(
+        self,
+        directory: Path,
+        device: str,
+        num_inference_steps: int | None = None,
+        noise_scheduler: str | None = None,
+        initial_noise: str = "random",
+        noise_seed: int = 0,
+    ) -> None:
+        """`num_inference_steps` and `noise_scheduler` ("DDPM"/"DDIM") override a diffusion base's sampler on
+        the same weights; `initial_noise="fixed"` starts every chunk from one noise tensor drawn with
+        `noise_seed` and "zero" from zeros (both deterministic with DDIM), "random" from fresh noise as
+        LeRobot does."""
         super().__init__()
         directory = Path(directory)
         config = PreTrainedConfig.from_pretrained(directory)
         _check_chunking(config)
         config.device = device
         config.pretrained_path = directory
-        if num_inference_steps is not None:
-            if not hasattr(config, "num_inference_steps"):
+        overrides = (("num_inference_steps", num_inference_steps), ("noise_scheduler_type", noise_scheduler))
+        for name, value in overrides:
+            if value is None:
+                continue
+            if not hasattr(config, name):
                 raise ValueError(
-                    f"base_num_inference_steps is set but the base policy ({config.type}) "
-                    "has no inference steps"
+                    f"base_{name.removesuffix('_type')} is set but the base policy ({config.type}) "
+                    f"has no {name}"
                 )
-            config.num_inference_steps = num_inference_steps
+            setattr(config, name, value)
+        if initial_noise not in ("random", "fixed", "zero"):
+            raise ValueError(f"base_initial_noise must be 'random', 'fixed' or 'zero', got {initial_noise!r}")
+        if initial_noise != "random" and getattr(config, "noise_scheduler_type", None) != "DDIM":
+            raise ValueError(
+                f"base_initial_noise={initial_noise!r} needs a DDIM sampler, but the base ({config.type}) "
+                f"samples with {getattr(config, 'noise_scheduler_type', None)!r}: "
+                "pass base_noise_scheduler='DDIM'"
+            )
 
         policy = get_policy_class(config.type).from_pretrained(directory, config=config)
         _check_weights(policy, directory)
@@ -341,12 +364,21 @@ class FrozenBase(nn.Module):
         self.n_action_steps = int(config.n_action_steps)
         self.n_obs_steps = int(getattr(config, "n_obs_steps", 1))
         self.takes_history = config.type in _HISTORY_BASE_TYPES
+        # One starting noise for every chunk (horizon, A), or None for LeRobot's fresh draw per chunk.
+        self.fixed_noise: Tensor | None = None
+        if initial_noise == "fixed":
+            generator = torch.Generator().manual_seed(int(noise_seed))
+            self.fixed_noise = torch.randn(int(config.horizon), self.action_dim, generator=generator)
+        elif initial_noise == "zero":
+            self.fixed_noise = torch.zeros(int(config.horizon), self.action_dim)
 
         self._chunk: Tensor | None = None
         self._chunk_index: Tensor | None = None
         self._history: dict[str, Tensor] = {}
         self._fresh: Tensor | None = None
         self._preprocessor_device: torch.device | None = None
+        # Which sub-envs' last `actions` call started a new chunk (held exploration noise follows it).
+        self.chunk_started: Tensor | None = None
         self.reset()
 
     def train(self, mode: bool = True) -> FrozenBase:
@@ -504,6 +536,9 @@ class FrozenBase(nn.Module):
 
     def _predict_chunk(self, inputs: dict[str, Tensor], noise: Tensor | None) -> Tensor:
         """Normalized base action chunk (b, n_action_steps, A) for the base's (history) inputs."""
+        if noise is None and self.fixed_noise is not None:
+            rows = next(iter(inputs.values())).shape[0]
+            noise = self.fixed_noise.to(self.device).unsqueeze(0).expand(rows, -1, -1)
         kwargs = {"noise": noise} if noise is not None else {}
         chunk = self.policy.predict_action_chunk(dict(inputs), **kwargs)
         if chunk.ndim != 3 or chunk.shape[1] < self.n_action_steps:
@@ -522,6 +557,7 @@ class FrozenBase(nn.Module):
         device = normalized[self.state_keys[0]].device
         self._update_history(normalized, batch_size, device)
         need = self._chunk_index >= self.n_action_steps
+        self.chunk_started = need.clone()
         if bool(need.any()):
             rows = need.nonzero().flatten()
             inputs = {k: v[rows] for k, v in self._history.items()}

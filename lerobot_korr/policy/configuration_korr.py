@@ -15,6 +15,10 @@ from lerobot.optim import AdamConfig
 DYNAMICS_CHOICES = ("koopman", "none", "mlp")
 KOOPMAN_OPERATOR_CHOICES = ("free", "stable")
 ACTIVATION_CHOICES = ("relu", "tanh", "gelu", "elu")
+BASE_NOISE_SCHEDULER_CHOICES = ("DDPM", "DDIM")
+BASE_INITIAL_NOISE_CHOICES = ("random", "fixed", "zero")
+EXPLORATION_NOISE_CHOICES = ("step", "chunk")
+CRITIC_INPUT_CHOICES = ("state", "state_base_action")
 
 
 @PreTrainedConfig.register_subclass("korr")
@@ -31,6 +35,15 @@ class KORRConfig(PreTrainedConfig):
             so a saved `korr` checkpoint always pins the exact base it was refined on. Ignored for local dirs.
         base_num_inference_steps: overrides the base's diffusion `num_inference_steps` (speed knob);
             `None` keeps the base's own value.
+        base_noise_scheduler: "DDPM" or "DDIM" replaces the diffusion base's sampler on the same weights
+            (DDIM's step is deterministic, eta = 0); `None` keeps the base's own.
+        base_initial_noise: "random" draws each chunk's starting noise afresh, as LeRobot does; "fixed"
+            starts every chunk of every sub-env from one noise tensor drawn with `base_noise_seed`, so
+            with DDIM the base is a deterministic function of its inputs (the same chunk for the same
+            observation history); "zero" starts every chunk from zeros (the distribution's centre).
+            DDPM adds fresh noise at every denoising step, so "fixed" and "zero" need DDIM.
+            Refinement and evaluation read these from the save, so a refined policy runs its base as
+            it was trained.
 
     Dynamics (what the residual actor conditions on):
         dynamics: "koopman" (KORR: z' = A g(x) + B a_base), "none" (ResiP: the actor sees [x, a_base]),
@@ -55,6 +68,16 @@ class KORRConfig(PreTrainedConfig):
     Residual actor and critic (Table 7):
         action_scale: executed action = base + action_scale * residual, in the base's normalized action space.
         init_log_std / learn_std: log std of the Gaussian residual (fixed at -1 by default).
+        init_log_std_per_dim: one log std per action dimension instead of `init_log_std` (empty: all equal).
+        residual_action_dims: the action dimensions the residual acts on (mean and noise; the others stay
+            the base's and add nothing to log-probabilities); empty means all of them.
+        exploration_noise: "step" samples the residual's Gaussian noise afresh at every step; "chunk" holds
+            one draw per sub-env for the base chunk it was drawn in, fresh when the base starts a new chunk.
+            The arm's servos track per-step jitter at ~0.7 of its size and a target held over a chunk at
+            ~0.95 (`../shared/notes/refinement-signal.md`): held noise moves the arm the way it is drawn.
+            The log-probability stays the per-step Gaussian's, as in gSDE's PPO.
+        critic_input: "state" (V(x)) or "state_base_action" (V(x, a_base), as ResiP's critic): every freshly
+            sampled base chunk changes the return, and a critic that sees a_base can predict that part.
         actor_*/critic_*: MLP sizes; the actor's last layer has no bias and is initialized to zero
             (`actor_last_layer_std=0`), so at initialization the executed action equals the base action.
         deterministic_eval: `select_action` uses the residual mean instead of a sample.
@@ -68,6 +91,9 @@ class KORRConfig(PreTrainedConfig):
     base_policy_path: str | None = None
     base_policy_revision: str | None = None
     base_num_inference_steps: int | None = None
+    base_noise_scheduler: str | None = None
+    base_initial_noise: str = "random"
+    base_noise_seed: int = 0
 
     # Dynamics.
     dynamics: str = "koopman"
@@ -84,6 +110,9 @@ class KORRConfig(PreTrainedConfig):
     # Residual actor.
     action_scale: float = 0.1
     init_log_std: float = -1.0
+    init_log_std_per_dim: tuple[float, ...] = ()
+    residual_action_dims: tuple[int, ...] = ()
+    exploration_noise: str = "step"
     learn_std: bool = False
     actor_hidden_size: int = 256
     actor_num_layers: int = 2
@@ -97,6 +126,7 @@ class KORRConfig(PreTrainedConfig):
     critic_activation: str = "relu"
     critic_last_layer_std: float = 0.25
     critic_last_layer_bias_const: float = 0.25
+    critic_input: str = "state"
 
     deterministic_eval: bool = True
     # Also store a copy of the base checkpoint (under `base/`) with every save, and load from that copy:
@@ -128,6 +158,31 @@ class KORRConfig(PreTrainedConfig):
             problems.append(
                 f"koopman_operator must be one of {KOOPMAN_OPERATOR_CHOICES}, got {self.koopman_operator!r}"
             )
+        choices = {
+            "base_noise_scheduler": (None, *BASE_NOISE_SCHEDULER_CHOICES),
+            "base_initial_noise": BASE_INITIAL_NOISE_CHOICES,
+            "exploration_noise": EXPLORATION_NOISE_CHOICES,
+            "critic_input": CRITIC_INPUT_CHOICES,
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                problems.append(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.base_initial_noise != "random" and self.base_noise_scheduler != "DDIM":
+            problems.append(
+                f"base_initial_noise={self.base_initial_noise!r} needs base_noise_scheduler='DDIM' (got "
+                f"{self.base_noise_scheduler!r}): DDPM adds fresh noise at every denoising step, so a fixed "
+                "starting noise does not make the base deterministic"
+            )
+        self.init_log_std_per_dim = tuple(float(v) for v in self.init_log_std_per_dim)
+        if any(v != v or abs(v) == float("inf") for v in self.init_log_std_per_dim):
+            problems.append(f"init_log_std_per_dim must be finite, got {self.init_log_std_per_dim!r}")
+        self.residual_action_dims = tuple(self.residual_action_dims)
+        if any(not isinstance(d, int) or isinstance(d, bool) or d < 0 for d in self.residual_action_dims):
+            problems.append(
+                f"residual_action_dims must be non-negative integers, got {self.residual_action_dims!r}"
+            )
+        elif len(set(self.residual_action_dims)) != len(self.residual_action_dims):
+            problems.append(f"residual_action_dims has repeated dimensions: {self.residual_action_dims!r}")
         for name in ("actor_activation", "critic_activation"):
             if getattr(self, name) not in ACTIVATION_CHOICES:
                 problems.append(f"{name} must be one of {ACTIVATION_CHOICES}, got {getattr(self, name)!r}")

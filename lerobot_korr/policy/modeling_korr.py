@@ -28,10 +28,14 @@ state_dim = 58). Images are never part of x.
         is empty gets a fresh chunk; the base runs batched over those sub-envs only.
     policy.normalized_inputs(observation) -> (x, a_base)
         Both of the above with a single pass of the base pre-processor (cheaper in rollouts).
-    policy.get_action_and_value(x, a_base, residual=None, deterministic=False) -> KORRActionValue
-        Fields: residual (B, A): the Gaussian sample (pre-scale), its mean if deterministic, or the given
-        one; log_prob (B,); entropy (B,); value (B,); mean (B, A).
-    policy.get_value(x) -> Tensor (B,)
+    policy.get_action_and_value(x, a_base, residual=None, deterministic=False, noise=None) -> KORRActionValue
+        Fields: residual (B, A): the Gaussian sample (pre-scale, drawn with `noise` when given), its mean if
+        deterministic, or the given one; log_prob (B,); entropy (B,); value (B,); mean (B, A).
+    policy.exploration_noise(like) -> Tensor (B, A)
+        The step's standard-normal noise for the residual's sample: fresh per step, or held per sub-env
+        over its base chunk (`exploration_noise="chunk"`).
+    policy.get_value(x, a_base=None) -> Tensor (B,)
+        V(x), or V(x, a_base) with `critic_input="state_base_action"`.
     policy.executed_action(a_base, residual) -> Tensor (B, A)
         Normalized a_exe = a_base + config.action_scale * residual.
     policy.unnormalize_action(a_norm) -> Tensor (B, A)
@@ -171,7 +175,14 @@ class KORRPolicy(PreTrainedPolicy):
         config.base_policy_path = source.reference
         config.base_policy_revision = source.revision
         self.base_source: BaseSource = source
-        self.frozen_base = FrozenBase(source.directory, str(config.device), config.base_num_inference_steps)
+        self.frozen_base = FrozenBase(
+            source.directory,
+            str(config.device),
+            config.base_num_inference_steps,
+            noise_scheduler=config.base_noise_scheduler,
+            initial_noise=config.base_initial_noise,
+            noise_seed=config.base_noise_seed,
+        )
         self.frozen_base.check_features(config.input_features, config.output_features)
         # A korr policy's features are its base's (see KORRConfig._save_pretrained).
         config.input_features, config.output_features = self.frozen_base.features()
@@ -279,6 +290,9 @@ class KORRPolicy(PreTrainedPolicy):
     def reset(self, env_ids: Sequence[int] | Tensor | None = None) -> None:
         """Clear the chunk queues and observation histories of all sub-envs, or of `env_ids` only."""
         self.frozen_base.reset(env_ids)
+        if env_ids is None:
+            # A reset sub-env starts a new chunk, which redraws its held noise; all of them: none is held.
+            self._held_noise: Tensor | None = None
 
     # ------------------------------------------------------------------ residual actor, critic, dynamics
 
@@ -301,11 +315,28 @@ class KORRPolicy(PreTrainedPolicy):
         a_base: Tensor,
         residual: Tensor | None = None,
         deterministic: bool = False,
+        noise: Tensor | None = None,
     ) -> KORRActionValue:
-        return self.residual.get_action_and_value(x, a_base, residual, deterministic)
+        return self.residual.get_action_and_value(x, a_base, residual, deterministic, noise)
 
-    def get_value(self, x: Tensor) -> Tensor:
-        return self.residual.get_value(x)
+    def get_value(self, x: Tensor, a_base: Tensor | None = None) -> Tensor:
+        return self.residual.get_value(x, a_base)
+
+    def exploration_noise(self, like: Tensor) -> Tensor:
+        """Standard-normal noise (B, A) for the residual's sample at this step: a fresh draw per step
+        (`exploration_noise="step"`), or per sub-env one draw held until its base starts a new chunk
+        ("chunk"). Call it after the step's base action, which says where a chunk started."""
+        if self.config.exploration_noise == "step":
+            return torch.randn_like(like)
+        started = self.frozen_base.chunk_started
+        held = self._held_noise
+        if held is None or held.shape != like.shape or held.device != like.device or started is None:
+            held = torch.randn_like(like)
+        elif bool(started.any()):
+            held = held.clone()
+            held[started] = torch.randn_like(held[started])
+        self._held_noise = held
+        return held
 
     def executed_action(self, a_base: Tensor, residual: Tensor) -> Tensor:
         return self.residual.executed_action(a_base, residual)
@@ -321,7 +352,8 @@ class KORRPolicy(PreTrainedPolicy):
         normalized = self.frozen_base.normalize(batch)
         x = self._state(normalized)
         a_base = self.frozen_base.actions(normalized, noise)
-        residual = self.residual.execution_residual(x, a_base)
+        held = None if self.config.deterministic_eval else self.exploration_noise(a_base)
+        residual = self.residual.execution_residual(x, a_base, held)
         return self.frozen_base.unnormalize(self.residual.executed_action(a_base, residual))
 
     @torch.no_grad()

@@ -76,10 +76,10 @@ def make_dynamics(config: KORRConfig, state_dim: int, action_dim: int) -> nn.Mod
 
 
 class KORRResidual(nn.Module):
-    """Residual actor pi_res(dynamics.imagine(x, a_base)), critic V(x) and the dynamics model.
+    """Residual actor pi_res(dynamics.imagine(x, a_base)), critic V(x) or V(x, a_base), and the dynamics.
 
-    get_action_and_value(x, a_base, residual=None, deterministic=False) -> KORRActionValue
-    get_value(x) -> (B,)
+    get_action_and_value(x, a_base, residual=None, deterministic=False, noise=None) -> KORRActionValue
+    get_value(x, a_base=None) -> (B,)           a_base is required with critic_input="state_base_action"
     execution_residual(x, a_base) -> (B, A)     the residual executed per step (no critic)
     executed_action(a_base, residual) -> (B, A) a_base + action_scale * residual
     imagine(x, a) / dynamics_loss(x, a, x_next, mask)
@@ -107,13 +107,32 @@ class KORRResidual(nn.Module):
             last_std=config.actor_last_layer_std,
             last_bias=config.actor_bias_on_last_layer,
         )
-        log_std = torch.full((action_dim,), float(config.init_log_std))
+        if config.init_log_std_per_dim and len(config.init_log_std_per_dim) != action_dim:
+            raise ValueError(
+                f"init_log_std_per_dim has {len(config.init_log_std_per_dim)} values, the base's action "
+                f"has {action_dim} dimensions"
+            )
+        if config.residual_action_dims and max(config.residual_action_dims) >= action_dim:
+            raise ValueError(
+                f"residual_action_dims {tuple(config.residual_action_dims)} names dimensions outside the "
+                f"base's {action_dim}-dimensional action"
+            )
+        if config.init_log_std_per_dim:
+            log_std = torch.tensor(config.init_log_std_per_dim, dtype=torch.float32)
+        else:
+            log_std = torch.full((action_dim,), float(config.init_log_std))
+        # 1 where the residual acts, 0 where the base's action passes through untouched. Not saved: the
+        # config rebuilds it.
+        mask = torch.zeros(action_dim) if config.residual_action_dims else torch.ones(action_dim)
+        mask[list(config.residual_action_dims)] = 1.0
+        self.register_buffer("action_mask", mask, persistent=False)
         if config.learn_std:
             self.actor_log_std = nn.Parameter(log_std)
         else:
             self.register_buffer("actor_log_std", log_std)
+        critic_in = state_dim + (action_dim if config.critic_input == "state_base_action" else 0)
         self.critic = _mlp(
-            state_dim,
+            critic_in,
             config.critic_hidden_size,
             config.critic_num_layers,
             1,
@@ -171,36 +190,57 @@ class KORRResidual(nn.Module):
             features = torch.cat([features, goal.expand(features.shape[0], -1)], dim=-1)
         return features
 
+    def residual_mean(self, x: Tensor, a_base: Tensor) -> Tensor:
+        """The actor's mean residual, zero on the dimensions outside `residual_action_dims`."""
+        return self.actor_mean(self.actor_input(x, a_base)) * self.action_mask
+
     def get_action_and_value(
         self,
         x: Tensor,
         a_base: Tensor,
         residual: Tensor | None = None,
         deterministic: bool = False,
+        noise: Tensor | None = None,
     ) -> KORRActionValue:
-        mean = self.actor_mean(self.actor_input(x, a_base))
+        """`noise` (B, A), standard normal, is the sample's noise when given (e.g. held over a chunk);
+        otherwise a fresh draw."""
+        mean = self.residual_mean(x, a_base)
+        std = self.actor_log_std.exp().expand_as(mean)
         # Argument validation costs more than the tiny MLPs around it; the inputs are ours.
-        dist = Normal(mean, self.actor_log_std.exp().expand_as(mean), validate_args=False)
+        dist = Normal(mean, std, validate_args=False)
         if residual is None:
-            residual = mean if deterministic else dist.sample()
+            if deterministic:
+                residual = mean
+            else:
+                noise = torch.randn_like(mean) if noise is None else noise
+                # A sample is data, like `dist.sample()`: the log-prob's gradient must reach the mean.
+                residual = (mean + std * noise * self.action_mask).detach()
+        mask = self.action_mask
         return KORRActionValue(
             residual=residual,
-            log_prob=dist.log_prob(residual).sum(dim=-1),
-            entropy=dist.entropy().sum(dim=-1),
-            value=self.critic(x).squeeze(-1),
+            log_prob=(dist.log_prob(residual) * mask).sum(dim=-1),
+            entropy=(dist.entropy() * mask).sum(dim=-1),
+            value=self.get_value(x, a_base),
             mean=mean,
         )
 
-    def get_value(self, x: Tensor) -> Tensor:
+    def get_value(self, x: Tensor, a_base: Tensor | None = None) -> Tensor:
+        """V(x), or V(x, a_base) with `critic_input="state_base_action"` (then `a_base` is required)."""
+        if self.config.critic_input == "state_base_action":
+            if a_base is None:
+                raise ValueError("critic_input='state_base_action' needs the base action to give a value")
+            x = torch.cat([x, a_base], dim=-1)
         return self.critic(x).squeeze(-1)
 
-    def execution_residual(self, x: Tensor, a_base: Tensor) -> Tensor:
-        """The residual of an executed step: the mean under `deterministic_eval`, else a sample."""
+    def execution_residual(self, x: Tensor, a_base: Tensor, noise: Tensor | None = None) -> Tensor:
+        """The residual of an executed step: the mean under `deterministic_eval`, else a sample (with
+        `noise` when given)."""
         # Only the actor runs per executed step: no critic, no distribution object.
-        mean = self.actor_mean(self.actor_input(x, a_base))
+        mean = self.residual_mean(x, a_base)
         if self.config.deterministic_eval:
             return mean
-        return mean + self.actor_log_std.exp() * torch.randn_like(mean)
+        noise = torch.randn_like(mean) if noise is None else noise
+        return mean + self.actor_log_std.exp() * noise * self.action_mask
 
     def executed_action(self, a_base: Tensor, residual: Tensor) -> Tensor:
         return a_base + self.config.action_scale * residual

@@ -91,11 +91,22 @@ class PPOConfig:
     lr_critic: float = 5e-3
     # AdamW weight decay for both groups.
     weight_decay: float = 1e-6
-    # Linear learning-rate warm-up length, in iterations, then a cosine decay to `min_lr_ratio * lr`
-    # at the last iteration.
+    # Linear learning-rate warm-up length, in iterations, then the `lr_schedule`.
     warmup_iterations_actor: int = 10
     warmup_iterations_critic: int = 10
+    # After the warm-up: "cosine" decays to `min_lr_ratio * lr` over `lr_horizon_iterations` (and stays
+    # there after), "constant" holds the peak.
+    lr_schedule: str = "cosine"
+    # The cosine's length in iterations, warm-up included; `None` uses the run's `num_iterations`. A
+    # horizon of its own keeps the lr of a short run (or a run extended on resume) where it was meant to
+    # be: over the experiment's 90 iterations the cosine to 0 left the actor a mean lr of half its peak.
+    # ResiP's schedule spans its whole ~1,400-iteration horizon.
+    lr_horizon_iterations: int | None = None
     min_lr_ratio: float = 0.0
+    # End an episode cut at its cap as done (no bootstrap from its last observation's value), as ResiP
+    # (`truncation_as_done: true`). The observation carries no time, so V(x) at the cap cannot tell that
+    # the episode ends there; a bootstrap credits the cap with a value the critic cannot predict.
+    truncation_as_done: bool = False
     # Train only the critic for this many first iterations (the actor's lr is 0), so that early advantages
     # come from a value function that has seen the base policy's returns.
     critic_only_iterations: int = 0
@@ -117,6 +128,12 @@ class PPOConfig:
         for name in ("warmup_iterations_actor", "warmup_iterations_critic", "critic_only_iterations"):
             if getattr(self, name) < 0:
                 problems.append(f"ppo.{name} must be >= 0, got {getattr(self, name)}")
+        if self.lr_schedule not in ("cosine", "constant"):
+            problems.append(f"ppo.lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
+        if self.lr_horizon_iterations is not None and self.lr_horizon_iterations < 1:
+            problems.append(
+                f"ppo.lr_horizon_iterations must be >= 1 or null, got {self.lr_horizon_iterations}"
+            )
         if self.target_kl is not None and self.target_kl <= 0:
             problems.append(f"ppo.target_kl must be > 0 or null, got {self.target_kl}")
         if problems:
@@ -244,6 +261,12 @@ class KORRTrainConfig:
             raise ValueError(
                 f"num_envs * steps_per_iteration = {batch} is not divisible by "
                 f"ppo.num_minibatches = {self.ppo.num_minibatches}"
+            )
+        critic_input = getattr(self.policy, "critic_input", "state")
+        if critic_input == "state_base_action" and not self.ppo.truncation_as_done:
+            raise ValueError(
+                "policy.critic_input='state_base_action' needs ppo.truncation_as_done=true: bootstrapping a "
+                "truncated episode needs V at its last observation, whose base action is never computed"
             )
         if self.policy.push_to_hub and not self.policy.repo_id:
             raise ValueError("'repo_id' argument missing. Please specify it to push the model to the hub.")

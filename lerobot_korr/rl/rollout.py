@@ -91,20 +91,34 @@ class EpisodeStats:
 
 
 @torch.no_grad()
-def policy_step(
-    policy: Any, batch: dict[str, Tensor], deterministic: bool
-) -> tuple[Tensor, Tensor, Any, Tensor, np.ndarray]:
-    """One batched decision: state x, base action, residual sample/value, executed action, raw env action."""
+def policy_inputs(policy: Any, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+    """The state x and the base action of a raw observation batch (this advances the base's chunk queues)."""
     if hasattr(policy, "normalized_inputs"):
         # One pass of the base pre-processor for both.
-        x, a_base = policy.normalized_inputs(batch)
-    else:
-        x = policy.state_vector(batch)
-        a_base = policy.base_action(batch)
-    out = policy.get_action_and_value(x, a_base, deterministic=deterministic)
+        return policy.normalized_inputs(batch)
+    return policy.state_vector(batch), policy.base_action(batch)
+
+
+@torch.no_grad()
+def policy_step(
+    policy: Any,
+    batch: dict[str, Tensor],
+    deterministic: bool,
+    inputs: tuple[Tensor, Tensor] | None = None,
+) -> tuple[Tensor, Tensor, Any, Tensor, np.ndarray]:
+    """One batched decision: state x, base action, residual sample/value, executed action, raw env action.
+    `inputs` are this observation's (x, a_base) when already computed (`policy_inputs`)."""
+    x, a_base = policy_inputs(policy, batch) if inputs is None else inputs
+    noise = None if deterministic else _exploration_noise(policy, a_base)
+    out = policy.get_action_and_value(x, a_base, deterministic=deterministic, noise=noise)
     a_exe = policy.executed_action(a_base, out.residual)
     env_action = policy.unnormalize_action(a_exe).detach().cpu().numpy().astype(np.float32)
     return x, a_base, out, a_exe, env_action
+
+
+def _exploration_noise(policy: Any, a_base: Tensor) -> Tensor | None:
+    # Policies without held noise draw their own.
+    return policy.exploration_noise(a_base) if hasattr(policy, "exploration_noise") else None
 
 
 class RolloutCollector:
@@ -119,11 +133,18 @@ class RolloutCollector:
         gamma: float,
         gae_lambda: float,
         reward_normalizer: RewardNormalizer,
+        truncation_as_done: bool = False,
     ) -> None:
+        """`truncation_as_done`: an episode cut at its cap ends there (no bootstrap), as ResiP's rollouts;
+        otherwise its last step adds gamma * V of the episode's last observation."""
         self.vec_env, self.policy, self.num_envs = vec_env, policy, num_envs
         self.device, self.gamma, self.gae_lambda = device, gamma, gae_lambda
         self.reward_normalizer = reward_normalizer
+        self.truncation_as_done = truncation_as_done
         self.obs: Mapping[str, Any] | None = None
+        # (x, a_base) of `obs`, computed at the end of the last rollout for its closing value: the next
+        # step's decision uses them instead of advancing the base's queues a second time on one observation.
+        self._pending: tuple[Tensor, Tensor] | None = None
         self.needs_reset = True
         self._ep_return = np.zeros(num_envs, dtype=np.float64)
         self._ep_length = np.zeros(num_envs, dtype=np.int64)
@@ -132,6 +153,7 @@ class RolloutCollector:
     def reset(self, seed: int | None) -> Mapping[str, Any]:
         self.obs, _ = self.vec_env.reset(seed=seed)
         self.policy.reset()
+        self._pending = None
         self.reward_normalizer.reset_returns()
         self._ep_return[:] = 0
         self._ep_length[:] = 0
@@ -156,7 +178,8 @@ class RolloutCollector:
                 raise RolloutInterrupted(f"stop requested at rollout step {t}")
             batch = observation_to_batch(self.obs, self.device)
             check_finite_observation(batch, f"rollout step {t}")
-            x, a_base, out, a_exe, env_action = policy_step(policy, batch, deterministic=False)
+            inputs, self._pending = self._pending, None
+            x, a_base, out, a_exe, env_action = policy_step(policy, batch, deterministic=False, inputs=inputs)
             # The env workers ignore SIGINT, so a Ctrl-C never fails this step: it is seen by should_stop.
             next_obs, reward, terminated, truncated, info = self.vec_env.step(env_action)
             terminated = np.asarray(terminated, dtype=bool)
@@ -167,10 +190,11 @@ class RolloutCollector:
 
             done_t = torch.from_numpy(done)
             reward_t = self.reward_normalizer(torch.from_numpy(raw_reward).float(), done_t).to(self.device)
-            # Truncation at the episode cap is not failure: bootstrap with the value of the episode's last
-            # observation (kept in `final_obs`, since the env has already reset that row).
+            # Unless truncation counts as done, the cap is not failure: bootstrap with the value of the
+            # episode's last observation (kept in `final_obs`, since the env has already reset that row).
+            # An env whose physics diverged terminates (a failure), so it never bootstraps.
             bootstrap_rows = np.nonzero(truncated & ~terminated)[0]
-            if bootstrap_rows.size:
+            if bootstrap_rows.size and not self.truncation_as_done:
                 final_obs = info["final_obs"]
                 final_batch = observation_to_batch(_select_rows(final_obs, bootstrap_rows), self.device)
                 check_finite_observation(final_batch, f"final observation at rollout step {t}")
@@ -199,8 +223,9 @@ class RolloutCollector:
         batch = observation_to_batch(self.obs, self.device)
         check_finite_observation(batch, "end of rollout")
         with torch.no_grad():
-            x_last = policy.state_vector(batch)
-            next_value = policy.get_value(x_last)
+            x_last, a_base_last = policy_inputs(policy, batch)
+            next_value = policy.get_value(x_last, a_base_last)
+        self._pending = (x_last, a_base_last)
         buffer.finish(x_last, next_value, self.gamma, self.gae_lambda)
         return stats
 

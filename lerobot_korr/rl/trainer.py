@@ -296,6 +296,7 @@ class Trainer:
             cfg.ppo.gamma,
             cfg.ppo.gae_lambda,
             self.reward_normalizer,
+            truncation_as_done=cfg.ppo.truncation_as_done,
         )
         obs = self.collector.reset(seed=self.reset_seed(0))
         check_env_spaces(self.vec_env, obs, self.policy)

@@ -64,15 +64,20 @@ def make_optimizers(policy: Any, cfg: KORRTrainConfig) -> Optimizers:
     )
 
 
-def set_learning_rates(opt: Optimizers, cfg: KORRTrainConfig, iteration: int) -> tuple[float, float]:
-    """Warm-up + cosine, a pure function of the iteration (so nothing extra to checkpoint)."""
+def learning_rates(cfg: KORRTrainConfig, iteration: int) -> tuple[float, float]:
+    """(actor, critic) learning rates at an iteration: warm-up, then `ppo.lr_schedule` over its horizon."""
     ppo = cfg.ppo
-    lr_actor = ppo.lr_actor * warmup_cosine_factor(
-        iteration, ppo.warmup_iterations_actor, cfg.num_iterations, ppo.min_lr_ratio
-    )
-    lr_critic = ppo.lr_critic * warmup_cosine_factor(
-        iteration, ppo.warmup_iterations_critic, cfg.num_iterations, ppo.min_lr_ratio
-    )
+    horizon = ppo.lr_horizon_iterations or cfg.num_iterations
+    # A constant schedule is a cosine that never decays (min ratio 1).
+    floor = 1.0 if ppo.lr_schedule == "constant" else ppo.min_lr_ratio
+    lr_actor = ppo.lr_actor * warmup_cosine_factor(iteration, ppo.warmup_iterations_actor, horizon, floor)
+    lr_critic = ppo.lr_critic * warmup_cosine_factor(iteration, ppo.warmup_iterations_critic, horizon, floor)
+    return lr_actor, lr_critic
+
+
+def set_learning_rates(opt: Optimizers, cfg: KORRTrainConfig, iteration: int) -> tuple[float, float]:
+    """`learning_rates` set on the optimizers: a pure function of the iteration (nothing to checkpoint)."""
+    lr_actor, lr_critic = learning_rates(cfg, iteration)
     for group in opt.actor.param_groups:
         group["lr"] = lr_actor
     for group in opt.critic.param_groups:

@@ -26,12 +26,24 @@ from tqdm import tqdm
 
 from lerobot_korr.envs.configs import FurnitureEnvConfig
 
+# KORRConfig's fields that say how the frozen base samples.
+BASE_SAMPLING = ("base_noise_scheduler", "base_num_inference_steps", "base_initial_noise", "base_noise_seed")
+
 
 @dataclass
 class PolicyRef:
     # A korr save or a LeRobot chunking-policy checkpoint: local folder or Hub repo id.
     path: str = "policies/dp_one_leg_low"
     device: str = "cpu"
+    # How a plain checkpoint's base samples (KORRConfig's fields of the same names; `None` keeps the
+    # checkpoint's own). A korr save runs its base as it was refined, so these are refused for one.
+    base_noise_scheduler: str | None = None
+    base_num_inference_steps: int | None = None
+    base_initial_noise: str | None = None
+    base_noise_seed: int | None = None
+
+    def base_sampling(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in BASE_SAMPLING if getattr(self, name) is not None}
 
 
 @dataclass
@@ -50,8 +62,9 @@ class EvalConfig:
     torch_num_threads: int = 0
 
 
-def load_policy(path: str, device: str = "cpu") -> Any:
-    """A `KORRPolicy` for `path`: loaded if it is a korr save, else wrapped around the checkpoint."""
+def load_policy(path: str, device: str = "cpu", base_sampling: dict[str, Any] | None = None) -> Any:
+    """A `KORRPolicy` for `path`: loaded if it is a korr save, else wrapped around the checkpoint, whose
+    base samples as `base_sampling` (KORRConfig fields) says."""
     from lerobot.configs.policies import PreTrainedConfig
 
     from lerobot_korr.policy.configuration_korr import KORRConfig
@@ -62,9 +75,14 @@ def load_policy(path: str, device: str = "cpu") -> Any:
         raise FileNotFoundError(f"{local} holds no config.json: it is not a LeRobot policy checkpoint")
     config = PreTrainedConfig.from_pretrained(path)
     if config.type == "korr":
+        if base_sampling:
+            raise ValueError(
+                f"{path} is a korr save, which runs its base as it was refined; "
+                f"--policy.{', --policy.'.join(base_sampling)} apply to a plain base checkpoint only"
+            )
         policy = KORRPolicy.from_pretrained(path)
     else:
-        policy = KORRPolicy(KORRConfig(base_policy_path=path, device=device))
+        policy = KORRPolicy(KORRConfig(base_policy_path=path, device=device, **(base_sampling or {})))
     return policy.to(device).eval()
 
 
@@ -113,7 +131,7 @@ def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
         torch.set_num_threads(cfg.torch_num_threads)
     # The code that runs is the checkout as it is now (a long evaluation may see later commits land).
     revision = git_revision(Path(__file__).parent)
-    policy = load_policy(cfg.policy.path, cfg.policy.device)
+    policy = load_policy(cfg.policy.path, cfg.policy.device, cfg.policy.base_sampling())
     # The diffusion base draws noise from torch's generator: seed it so a record can be re-run exactly.
     torch.manual_seed(cfg.seed)
     t0 = time.perf_counter()
@@ -123,6 +141,15 @@ def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
     low, high = wilson_interval(n_success, cfg.n_episodes)
     return {
         "policy": cfg.policy.path,
+        "base_sampling": {
+            name: getattr(policy.config, name)
+            for name in (
+                "base_noise_scheduler",
+                "base_num_inference_steps",
+                "base_initial_noise",
+                "base_noise_seed",
+            )
+        },
         "task": cfg.env.task,
         "randomness": cfg.env.randomness,
         "disturbance": cfg.env.disturbance,
