@@ -62,8 +62,8 @@ def shown(path: Path) -> str:
 
 
 # name -> overrides of the shared config. The order is the order of training (the budget's priority):
-# the stable A before the MLP, since the free A's measured trouble (README, "KORR with the free A") makes
-# free against stable the question the policy's default waits on.
+# the stable A before the MLP, since the free A's measured trouble (docs/refinement.md, "The Koopman
+# operator") makes free against stable the question the policy's default waits on.
 VARIANTS: dict[str, list[str]] = {
     "resip": ["--policy.dynamics=none"],
     "korr": ["--policy.dynamics=koopman", "--policy.koopman_operator=free"],

@@ -7,7 +7,7 @@ policy:
   dynamics: koopman
   obs_lift_dim: 256
   lift_hidden_dims: [256]
-  # stable: ||A||_2 <= 1; the official code's unconstrained A is `free` (README, "Results", on why)
+  # stable: ||A||_2 <= 1; the official code's unconstrained A is `free` (docs/results.md, on why)
   koopman_operator: stable
   koopman_init_std: 1.0
   detach_dynamics_from_rl: false

@@ -52,7 +52,7 @@ class KORRConfig(PreTrainedConfig):
         lift_hidden_dims: hidden widths of the lift MLP g.
         koopman_operator: "stable" (A = W * min(1, rho / ||W||_2), so the spectral radius of A is at most
             `koopman_max_spectral_norm`) or "free" (an unconstrained matrix A, as in the official code).
-            "stable" is the default because of what the two did on one_leg (README, "Results"): on
+            "stable" is the default because of what the two did on one_leg (docs/results.md): on
             held-out rollouts the free A's one-step error was 22.5 times its targets' variance after
             1M env steps (chained predictions grew ~255x a step), the stable A's 0.07 after 168k; and
             the free A's input scale stopped most of its early PPO updates after 2 of 50 epochs.
