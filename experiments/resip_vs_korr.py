@@ -70,12 +70,38 @@ VARIANTS: dict[str, list[str]] = {
     "korr_stable": ["--policy.dynamics=koopman", "--policy.koopman_operator=stable"],
     "resip_mlp": ["--policy.dynamics=mlp"],
 }
+# Issue 29's settings (docs/refinement.md, "Closing the gaps to ResiP"): the base sampled
+# deterministically (DDIM, zero starting noise; results/base_sampling/), the critic on [x, a_base],
+# truncation as done, a constant lr after ResiP's 5-iteration actor warm-up, 10 epochs of 4 minibatches,
+# rewards scaled by the return's running std (clip 5, ResiP's), and exploration noise held over each base
+# chunk on the dimensions that move the arm (not the two constant 6D-rotation entries nor the clipped
+# gripper).
+REFINE_FLAGS = [
+    "--policy.base_noise_scheduler=DDIM",
+    "--policy.base_num_inference_steps=16",
+    "--policy.base_initial_noise=zero",
+    "--policy.critic_input=state_base_action",
+    "--policy.exploration_noise=chunk",
+    "--policy.residual_action_dims=[0,1,2,3,4,6,7]",
+    "--ppo.truncation_as_done=true",
+    "--ppo.lr_schedule=constant",
+    "--ppo.warmup_iterations_actor=5",
+    "--ppo.warmup_iterations_critic=0",
+    "--ppo.update_epochs=10",
+    "--ppo.num_minibatches=4",
+    "--ppo.normalize_reward=true",
+    "--ppo.reward_clip=5.0",
+]
+VARIANTS["resip_det"] = ["--policy.dynamics=none", *REFINE_FLAGS]
+VARIANTS["korr_stable_det"] = ["--policy.dynamics=koopman", "--policy.koopman_operator=stable", *REFINE_FLAGS]
 LABELS = {
     "base": "DP (base)",
     "resip": "ResiP",
     "korr": "KORR (free A)",
     "resip_mlp": "ResiP + MLP dynamics",
     "korr_stable": "KORR (stable A)",
+    "resip_det": "ResiP, issue 29 settings",
+    "korr_stable_det": "KORR (stable A), issue 29 settings",
 }
 # (randomness, disturbance): Table 1 is low w/o and w/; Table 2 is the low-trained policies at med.
 SETTINGS = [("low", False), ("low", True), ("med", False), ("med", True)]
