@@ -42,7 +42,7 @@ MODES = {
 }
 
 
-def _restored_trainer(source: Path, workdir: Path, make_env: Any = None) -> Any:
+def restored_trainer(source: Path, workdir: Path, make_env: Any = None) -> Any:
     """A Trainer set up as `--resume` sets it up from the checkpoint folder `source` (policy, optimizer
     moments, RNG), or as a new run starts from the train config file `source`; it writes only into
     `workdir`."""
@@ -66,7 +66,7 @@ def _restored_trainer(source: Path, workdir: Path, make_env: Any = None) -> Any:
     return trainer
 
 
-def _collect(trainer: Any) -> Any:
+def collect_rollout(trainer: Any) -> Any:
     from tqdm import tqdm
 
     cfg = trainer.cfg
@@ -143,7 +143,7 @@ def kl_sources(checkpoint: Path, epochs: int, make_env: Any = None) -> dict[str,
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="kl_sources_") as tmp:
-        trainer = _restored_trainer(checkpoint, Path(tmp), make_env)
+        trainer = restored_trainer(checkpoint, Path(tmp), make_env)
         if trainer.iteration >= trainer.cfg.num_iterations:
             trainer.close()
             raise ValueError(
@@ -152,7 +152,7 @@ def kl_sources(checkpoint: Path, epochs: int, make_env: Any = None) -> dict[str,
                 "earlier checkpoint"
             )
         try:
-            buffer = _collect(trainer)
+            buffer = collect_rollout(trainer)
         finally:
             trainer.close()
         batch = next(buffer.minibatches(1, torch.Generator().manual_seed(0)))

@@ -76,10 +76,13 @@ VARIANTS: dict[str, list[str]] = {
 # rewards scaled by the return's running std (clip 5, ResiP's), and exploration noise held over each base
 # chunk on the dimensions that move the arm (not the two constant 6D-rotation entries nor the clipped
 # gripper).
-REFINE_FLAGS = [
+BASE_DET_FLAGS = [
     "--policy.base_noise_scheduler=DDIM",
     "--policy.base_num_inference_steps=16",
     "--policy.base_initial_noise=zero",
+]
+REFINE_FLAGS = [
+    *BASE_DET_FLAGS,
     "--policy.critic_input=state_base_action",
     "--policy.exploration_noise=chunk",
     "--policy.residual_action_dims=[0,1,2,3,4,6,7]",
@@ -94,8 +97,19 @@ REFINE_FLAGS = [
 ]
 VARIANTS["resip_det"] = ["--policy.dynamics=none", *REFINE_FLAGS]
 VARIANTS["korr_stable_det"] = ["--policy.dynamics=koopman", "--policy.koopman_operator=stable", *REFINE_FLAGS]
+# The base each variant refines, as `lerobot-korr-eval` runs it: the committed DP base as it samples
+# (DDPM 16, fresh noise), or the same weights with the deterministic sampler of the issue-29 variants.
+BASES = {"base": [], "base_det": BASE_DET_FLAGS}
+BASE_OF = {"resip_det": "base_det", "korr_stable_det": "base_det"}
+
+
+def base_of(variant: str) -> str:
+    return BASE_OF.get(variant, "base")
+
+
 LABELS = {
     "base": "DP (base)",
+    "base_det": "DP (base), DDIM 16 from zero noise",
     "resip": "ResiP",
     "korr": "KORR (free A)",
     "resip_mlp": "ResiP + MLP dynamics",
@@ -233,11 +247,16 @@ def policies_to_evaluate(exp: Experiment, variants: list[str]) -> dict[str, tupl
     start, iteration 0) is the base and is not evaluated again; the table shows the base's row for it."""
     found: dict[str, tuple[Path, list]] = {"base": (exp.base, SETTINGS)}
     for variant in variants:
+        found.setdefault(base_of(variant), (exp.base, SETTINGS))
+    for variant in variants:
         done = trained_iterations(exp, variant)
         if done >= iterations_for(exp) and best_policy(exp, variant).exists():
             found[variant + FINAL] = (final_policy(exp, variant), FINAL_SETTINGS)
             if best_is_base(exp, variant):
-                print(f"{variant}: its best has a zero residual (the base's episodes); not evaluated again")
+                print(
+                    f"{variant}: its best has a zero residual ({base_of(variant)}'s episodes); "
+                    "not evaluated again"
+                )
             else:
                 found[variant] = (best_policy(exp, variant), SETTINGS)
         else:
@@ -281,6 +300,7 @@ def evaluate(exp: Experiment, variants: list[str]) -> None:
                     [
                         str(BIN / "lerobot-korr-eval"),
                         f"--policy.path={shown(policy)}",
+                        *BASES.get(name, []),
                         "--env.task=one_leg",
                         f"--env.randomness={randomness}",
                         f"--env.disturbance={'true' if disturbed else 'false'}",
@@ -439,11 +459,11 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
     ]
     for name in names:
         variant = name.removesuffix(FINAL)
-        steps = "0" if name == "base" else f"{summaries[variant]['env_steps']:,}"
+        steps = "0" if name in BASES else f"{summaries[variant]['env_steps']:,}"
         cells = []
         # A zero-residual best is the base (policies_to_evaluate does not evaluate it): its row is the base's.
         best_is_base = name in summaries and summaries[name].get("best_is_base")
-        same = "base" if best_is_base else name
+        same = base_of(variant) if best_is_base else name
         for r, d in SETTINGS:
             cells.append(_cell(records.get((same, r, d))))
             if (r, d) != ("med", True):
@@ -494,6 +514,12 @@ def paired_comparisons(names: list[str], records: dict) -> list[dict[str, Any]]:
     from lerobot_korr.rl.evaluation import paired_comparison
 
     pairs = [(name, "base") for name in names if name != "base"]
+    # A variant on the deterministic base against that base too: the refinement's own gain.
+    pairs += [
+        (name, base_of(name.removesuffix(FINAL)))
+        for name in names
+        if base_of(name.removesuffix(FINAL)) not in ("base", name)
+    ]
     lasts = [name for name in names if name.endswith(FINAL)]
     pairs += [(later, earlier) for i, later in enumerate(lasts) for earlier in lasts[:i]]
     found = []
@@ -546,7 +572,7 @@ def _paired_table(comparisons: list[dict[str, Any]], summaries: dict) -> str:
 
 def _row_label(name: str, summaries: dict) -> str:
     variant = name.removesuffix(FINAL)
-    if name == "base":
+    if name in BASES:
         return LABELS[name]
     if name != variant:
         return f"{LABELS[variant]}, last (iteration {summaries[variant]['iterations']})"
@@ -611,7 +637,8 @@ def report(exp: Experiment, variants: list[str]) -> None:
     from lerobot_korr.rl.evaluation import git_revision, machine_description
 
     exp.results.mkdir(parents=True, exist_ok=True)
-    names = ["base", *(name for v in variants for name in (v, v + FINAL))]
+    bases = list(dict.fromkeys(["base", *(base_of(v) for v in variants)]))
+    names = [*bases, *(name for v in variants for name in (v, v + FINAL))]
     records = {
         (name, r, d): json.loads(p.read_text())
         for name in names
@@ -660,7 +687,7 @@ def status(exp: Experiment, variants: list[str]) -> None:
     for variant in variants:
         done = trained_iterations(exp, variant)
         print(f"{variant}: {done}/{iterations_for(exp)} iterations in {shown(run_dir(exp, variant))}")
-    evaluated = [("base", SETTINGS)]
+    evaluated = [(b, SETTINGS) for b in dict.fromkeys(["base", *(base_of(v) for v in variants)])]
     for variant in variants:
         evaluated += [(variant + FINAL, FINAL_SETTINGS), (variant, SETTINGS)]
     for name, settings in evaluated:

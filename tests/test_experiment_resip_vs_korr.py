@@ -264,3 +264,28 @@ def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, mo
     commands.clear()
     exp_mod.main(["evaluate", "--variants=resip", *common])
     assert len(commands) == 4 * 3 + 2 * 3 and not any(f"--policy.path={best}" in c for c in commands)
+
+
+def test_deterministic_variants_are_measured_against_their_own_base(tmp_path, monkeypatch):
+    """The issue-29 variants refine the base sampled with DDIM from zero noise: that base is evaluated with
+    its sampling flags, each of their policies is paired with it and with the committed base, and it with
+    the committed base (what the sampler alone changes)."""
+    exp_mod = load_experiment("resip_vs_korr")
+    commands: list[list[str]] = []
+    monkeypatch.setattr(exp_mod, "_run", _fake_eval(commands))
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    base = _policy_folder(tmp_path / "base")
+    common = [f"--runs={runs}", f"--results={results}", f"--base={base}", "--n_episodes=4", "--chunk=4"]
+    exp_mod.main(["evaluate", "--variants=resip_det", *common])
+    det = [c for c in commands if "--policy.base_initial_noise=zero" in c]
+    assert len(commands) == 8 and len(det) == 4
+    assert all("--policy.base_noise_scheduler=DDIM" in c and f"--policy.path={base}" in c for c in det)
+    assert (results / "eval" / "base_det_low_wo.json").exists()
+
+    records = {
+        (name, "low", False): json.loads((results / "eval" / f"{src}_low_wo.json").read_text())
+        for name, src in [("base", "base"), ("base_det", "base_det"), ("resip_det_final", "base_det")]
+    }
+    names = ["base", "base_det", "resip_det", "resip_det_final"]
+    pairs = {(c["policy"], c["against"]) for c in exp_mod.paired_comparisons(names, records)}
+    assert pairs == {("base_det", "base"), ("resip_det_final", "base"), ("resip_det_final", "base_det")}

@@ -1,0 +1,57 @@
+"""experiments/ppo_signal.py: the critic diagnostics against hand-worked values, and the whole script on
+the point-env stand-in (two rollouts of a fresh run)."""
+
+import json
+
+import numpy as np
+import pytest
+from experiment_modules import load_experiment
+from rl_fixtures import make_point_env, make_tiny_base, train_config
+
+signal = load_experiment("ppo_signal")
+
+
+def test_roc_auc_counts_ordered_pairs_and_half_ties():
+    scores = np.array([0.9, 0.5, 0.5, 0.1])
+    labels = np.array([True, True, False, False])
+    # Pairs (positive, negative): (0.9, 0.5) > , (0.9, 0.1) >, (0.5, 0.5) tie, (0.5, 0.1) > -> 3.5 / 4.
+    assert signal.roc_auc(scores, labels) == pytest.approx(0.875)
+    assert np.isnan(signal.roc_auc(scores, np.ones(4, dtype=bool)))
+
+
+def test_episode_outcomes_follow_each_column():
+    done = np.array([[0, 0], [1, 0], [0, 0], [0, 1]], dtype=bool)
+    success = np.array([[0, 0], [1, 0], [0, 0], [0, 0]], dtype=bool)
+    end, won = signal.episode_outcomes(done, success)
+    assert end[:, 0].tolist() == [1, 1, 4, 4] and won[:, 0].tolist() == [True, True, False, False]
+    assert end[:, 1].tolist() == [3, 3, 3, 3] and not won[:, 1].any()
+
+
+def test_critic_diagnostics_on_a_critic_that_knows_the_returns():
+    gamma, steps = 0.9, 301
+    done = np.zeros((steps, 2), dtype=bool)
+    success = np.zeros((steps, 2), dtype=bool)
+    done[-1] = True
+    success[-1, 0] = True  # env 0 wins at the last step, env 1 is cut at the cap
+    reward = success.astype(float) * 2.0  # a normalized reward of scale 2
+    t = np.arange(steps)
+    values = np.stack([2.0 * gamma ** (steps - 1 - t), np.zeros(steps)], axis=1)
+    out = signal.critic_diagnostics(values, done, success, reward, gamma)
+    assert out["explained_variance_mc"] == pytest.approx(1.0)
+    assert out["success_reward_scale"] == 2.0
+    assert out["auc_of_value_for_success"]["100"] == {"auc": 1.0, "episodes": 2, "winners": 1}
+    flipped = signal.critic_diagnostics(values[:, ::-1].copy(), done, success, reward, gamma)
+    assert flipped["auc_of_value_for_success"]["200"]["auc"] == 0.0
+    assert flipped["explained_variance_mc"] < 0
+
+
+def test_the_script_on_two_rollouts_of_a_fresh_run(tmp_path):
+    cfg = train_config(tmp_path, make_tiny_base(tmp_path / "base"), env={"episode_length": 6})
+    cfg.validate()
+    cfg.output_dir = tmp_path / "unused"
+    config_file = tmp_path / "train_config.json"
+    cfg.save(config_file)
+    record = signal.ppo_signal(config_file, rollouts=3, make_env=make_point_env)
+    assert len(record["gradient_cosines"]) == 3 and all(-1 <= c <= 1 for c in record["gradient_cosines"])
+    assert len(record["critic"]) == 3 and record["rows_per_rollout"] == 32
+    json.dumps(record)
