@@ -74,7 +74,8 @@ class KORRConfig(PreTrainedConfig):
         exploration_noise: "step" samples the residual's Gaussian noise afresh at every step; "chunk" holds
             one draw per sub-env for the base chunk it was drawn in, fresh when the base starts a new chunk.
             The arm's servos track per-step jitter at ~0.7 of its size and a target held over a chunk at
-            ~0.95 (`../shared/notes/refinement-signal.md`): held noise moves the arm the way it is drawn.
+            ~0.95 (docs/refinement.md, "Closing the gaps to ResiP"): held noise moves the arm the way it is
+            drawn.
             The log-probability stays the per-step Gaussian's, as in gSDE's PPO.
         critic_input: "state" (V(x)) or "state_base_action" (V(x, a_base), as ResiP's critic): every freshly
             sampled base chunk changes the return, and a critic that sees a_base can predict that part.

@@ -194,6 +194,11 @@ class KORRResidual(nn.Module):
         """The actor's mean residual, zero on the dimensions outside `residual_action_dims`."""
         return self.actor_mean(self.actor_input(x, a_base)) * self.action_mask
 
+    def _sample(self, mean: Tensor, noise: Tensor | None) -> Tensor:
+        """mean + std * noise on the residual's dimensions; `noise` standard normal, a fresh draw if None."""
+        noise = torch.randn_like(mean) if noise is None else noise
+        return mean + self.actor_log_std.exp() * noise * self.action_mask
+
     def get_action_and_value(
         self,
         x: Tensor,
@@ -205,16 +210,11 @@ class KORRResidual(nn.Module):
         """`noise` (B, A), standard normal, is the sample's noise when given (e.g. held over a chunk);
         otherwise a fresh draw."""
         mean = self.residual_mean(x, a_base)
-        std = self.actor_log_std.exp().expand_as(mean)
         # Argument validation costs more than the tiny MLPs around it; the inputs are ours.
-        dist = Normal(mean, std, validate_args=False)
+        dist = Normal(mean, self.actor_log_std.exp().expand_as(mean), validate_args=False)
         if residual is None:
-            if deterministic:
-                residual = mean
-            else:
-                noise = torch.randn_like(mean) if noise is None else noise
-                # A sample is data, like `dist.sample()`: the log-prob's gradient must reach the mean.
-                residual = (mean + std * noise * self.action_mask).detach()
+            # A sample is data, like `dist.sample()`: the log-prob's gradient must reach the mean.
+            residual = mean if deterministic else self._sample(mean, noise).detach()
         mask = self.action_mask
         return KORRActionValue(
             residual=residual,
@@ -237,10 +237,7 @@ class KORRResidual(nn.Module):
         `noise` when given)."""
         # Only the actor runs per executed step: no critic, no distribution object.
         mean = self.residual_mean(x, a_base)
-        if self.config.deterministic_eval:
-            return mean
-        noise = torch.randn_like(mean) if noise is None else noise
-        return mean + self.actor_log_std.exp() * noise * self.action_mask
+        return mean if self.config.deterministic_eval else self._sample(mean, noise)
 
     def executed_action(self, a_base: Tensor, residual: Tensor) -> Tensor:
         return a_base + self.config.action_scale * residual
