@@ -10,6 +10,15 @@
 
 Target: whole-loop throughput >= 50% of env-only throughput.
 
+With `--side-by-side` it instead measures, in one run and per base (the committed base and a paper-sized
+U-Net), env-only and the rollout + PPO update loop in several ways: the old sequential loop with the
+base's own sampler (DDPM 16) and torch's default threads, and the overlapped loop (`overlap=True`: two
+env groups step apart while the policy decides for the other, the base's chunks in a background thread)
+with that sampler and with fewer deterministic steps (DDIM 8, DPM-Solver++ 4), one torch thread; also
+the sequential loop with those samplers, to tell the sampler's share from the overlap's. The variants run
+back to back and env-only is measured before and after them (their mean is the reference), so the load
+of a shared machine hits all alike; read the ratios.
+
 With `--processes 1 2` it instead runs the loop (rollout + PPO update, as the trainer does them) over 1
 and then 2 trainer processes (gloo on 127.0.0.1, as torchrun starts them). `--num-envs`, the
 `--num-workers` env processes and the cores' torch threads are split between the processes. For each
@@ -22,6 +31,7 @@ of the update and the per-step synchronization (the stop poll) as a share of the
     python benchmarks/bench_train.py --json results/bench_train.json
     python benchmarks/bench_train.py --processes 1 2 --iterations 3
     python benchmarks/bench_train.py --base-size paper --count-flops  # FLOPs per env step, no timing
+    python benchmarks/bench_train.py --side-by-side --steps 120         # old and new loops, both bases
 
 Without --base-path a randomly initialized diffusion base is built in a temp dir (weights don't change the
 cost). "small": down_dims (64, 128), horizon 16, 8 inference steps; "paper": down_dims (256, 512, 1024),
@@ -260,6 +270,163 @@ def measure_processes(args: argparse.Namespace) -> None:
         args.json.write_text(json.dumps({"cores": cores, "base": base, "runs": results}, indent=2))
 
 
+# name -> (overlapped, KORRConfig base-sampling fields (None: the base's own), torch threads (None: default))
+LOOPS = {
+    "sequential, own sampler, default threads (old)": (False, None, None),
+    "overlapped, own sampler, 1 thread": (True, None, 1),
+    "sequential, DDIM 8, 1 thread": (False, ("DDIM", 8), 1),
+    "overlapped, DDIM 8, 1 thread": (True, ("DDIM", 8), 1),
+    "sequential, DPMSolver++ 4, 1 thread": (False, ("DPMSolver++", 4), 1),
+    "overlapped, DPMSolver++ 4, 1 thread (new)": (True, ("DPMSolver++", 4), 1),
+}
+COMMITTED_BASE = Path(__file__).resolve().parents[1] / "policies" / "dp_one_leg_low"
+
+
+def replay(vec, actions: list[np.ndarray], n: int) -> float:
+    """Env-only env steps/s: the vector env reset with the rollout's seed, stepped with its actions."""
+    vec.reset(seed=1)
+    t0 = time.perf_counter()
+    for step_actions in actions:
+        vec.step(step_actions)
+    return n * len(actions) / (time.perf_counter() - t0)
+
+
+def side_by_side(args: argparse.Namespace) -> None:
+    """The --side-by-side measurement (see the module docstring)."""
+    from lerobot_korr.envs import FurnitureEnvConfig, make_vector_env
+    from lerobot_korr.policy.configuration_korr import KORRConfig
+    from lerobot_korr.policy.modeling_korr import KORRPolicy
+    from lerobot_korr.rl.buffer import RolloutBuffer
+    from lerobot_korr.rl.config import KORRTrainConfig, PPOConfig
+    from lerobot_korr.rl.evaluation import git_revision, machine_description
+    from lerobot_korr.rl.normalize import RewardNormalizer
+    from lerobot_korr.rl.rollout import RolloutCollector
+    from lerobot_korr.rl.update import make_optimizers, ppo_update
+
+    default_threads = torch.get_num_threads()
+    n, steps = args.num_envs, args.steps
+    env_cfg = FurnitureEnvConfig(task=args.task, randomness=args.randomness)
+    rows: list[dict] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        from policy_fixtures import make_diffusion_base
+
+        bases = {
+            "committed (policies/dp_one_leg_low, U-Net 64/128/256, DDPM 16)": COMMITTED_BASE,
+            "paper-sized U-Net 256/512/1024 (random weights, DDPM 16)": make_diffusion_base(
+                Path(tmp) / "paper", n_action_steps=8, **BASES["paper"]
+            ),
+        }
+        sequential = make_vector_env(env_cfg, num_envs=n, num_workers=args.num_workers)
+        overlapped = make_vector_env(env_cfg, num_envs=n, num_workers=args.num_workers, overlap=True)
+        try:
+            for vec in (sequential, overlapped):  # lazy initialization in every worker
+                obs, _ = vec.reset(seed=0)
+                for _ in range(5):
+                    obs, *_ = vec.step(hold_action(obs))
+            for base_name, base_path in bases.items():
+                recorded: list[np.ndarray] = []
+
+                env_sps: list[float] = []
+                update_s = None
+                results = {}
+                for loop_name, (overlap, sampling, threads) in LOOPS.items():
+                    fields = {}
+                    if sampling is not None:
+                        fields = dict(base_noise_scheduler=sampling[0], base_num_inference_steps=sampling[1])
+                    torch.set_num_threads(threads or default_threads)
+                    torch.manual_seed(0)
+                    policy = KORRPolicy(KORRConfig(device="cpu", base_policy_path=str(base_path), **fields))
+                    policy.eval()
+                    vec = overlapped if overlap else sequential
+                    env = vec if overlap or recorded else RecordingEnv(vec)
+                    collector = RolloutCollector(
+                        env,
+                        policy,
+                        n,
+                        "cpu",
+                        0.99,
+                        0.95,
+                        RewardNormalizer(n, 0.999, 10.0, False),
+                        overlap=overlap,
+                    )
+                    collector.reset(seed=1)
+                    buffer = RolloutBuffer(steps, n, policy.state_dim, policy.action_dim)
+                    t0 = time.perf_counter()
+                    collector.collect(buffer)
+                    rollout_s = time.perf_counter() - t0
+                    if not recorded:
+                        recorded = env.actions
+                        env_sps.append(replay(sequential, recorded, n))
+                        # The update does not depend on the loop: timed once, on the old loop's buffer.
+                        cfg = KORRTrainConfig(
+                            env=env_cfg,
+                            policy=policy.config,
+                            ppo=PPOConfig(
+                                update_epochs=args.update_epochs,
+                                num_minibatches=args.num_minibatches,
+                                target_kl=None,
+                            ),
+                            num_envs=n,
+                            steps_per_iteration=steps,
+                            output_dir=Path(tmp) / "run",
+                        )
+                        opt = make_optimizers(policy, cfg)
+                        t1 = time.perf_counter()
+                        ppo_update(policy, buffer, opt, cfg, torch.Generator().manual_seed(0))
+                        update_s = time.perf_counter() - t1
+                    results[loop_name] = rollout_s
+                    print(
+                        f"  {base_name[:9]} {loop_name}: rollout {n * steps / rollout_s:.1f} env steps/s",
+                        flush=True,
+                    )
+                torch.set_num_threads(default_threads)
+                env_sps.append(replay(sequential, recorded, n))
+                reference = float(np.mean(env_sps))
+                for loop_name, rollout_s in results.items():
+                    loop_sps = n * steps / (rollout_s + update_s)
+                    rows.append(
+                        {
+                            "base": base_name,
+                            "loop": loop_name,
+                            "rollout_sps": n * steps / rollout_s,
+                            "whole_loop_sps": loop_sps,
+                            "env_only_sps": reference,
+                            "env_only_runs_sps": env_sps,
+                            "update_s_per_iteration": update_s,
+                            "rollout_fraction_of_env_only": n * steps / rollout_s / reference,
+                            "whole_loop_fraction_of_env_only": loop_sps / reference,
+                        }
+                    )
+        finally:
+            sequential.close()
+            overlapped.close()
+
+    print(f"# git revision: {git_revision(Path(__file__).resolve().parents[1])}")
+    print(f"# machine: {machine_description()}; torch default threads {default_threads}")
+    print(
+        f"# {args.task} {args.randomness}, {n} envs x {steps} steps per rollout, {args.num_workers} env "
+        f"worker processes; PPO update {args.update_epochs} epochs x {args.num_minibatches} minibatches; "
+        "env-only: the old loop's actions replayed, before and after the variants (mean)"
+    )
+    for base_name in bases:
+        base_rows = [r for r in rows if r["base"] == base_name]
+        env_runs = ", ".join(f"{v:.0f}" for v in base_rows[0]["env_only_runs_sps"])
+        print(f"\n{base_name}")
+        print(
+            f"  env-only: {base_rows[0]['env_only_sps']:.1f} env steps/s (runs: {env_runs}); PPO update "
+            f"{base_rows[0]['update_s_per_iteration']:.2f} s/iteration"
+        )
+        print(f"  {'loop':<46} {'rollout/s':>9} {'% env':>6} {'whole loop/s':>12} {'% env':>6}")
+        for r in base_rows:
+            print(
+                f"  {r['loop']:<46} {r['rollout_sps']:9.1f} {100 * r['rollout_fraction_of_env_only']:5.0f}% "
+                f"{r['whole_loop_sps']:12.1f} {100 * r['whole_loop_fraction_of_env_only']:5.0f}%"
+            )
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(rows, indent=2))
+
+
 def count_flops(args: argparse.Namespace) -> None:
     """Floating-point operations per env step of the policy (base chunk + residual), counted by torch's
     FlopCounterMode over one chunk of executed steps: the basis of the README's GPU estimate."""
@@ -315,6 +482,9 @@ def main() -> None:
     )
     parser.add_argument("--iterations", type=int, default=2, help="timed iterations per process count")
     parser.add_argument("--count-flops", action="store_true", help="print the policy's FLOPs per env step")
+    parser.add_argument(
+        "--side-by-side", action="store_true", help="the old and the new loops with both bases, in one run"
+    )
     parser.add_argument("--worker-out", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
 
@@ -326,6 +496,8 @@ def main() -> None:
         return measure_processes(args)
     if args.count_flops:
         return count_flops(args)
+    if args.side_by_side:
+        return side_by_side(args)
     from lerobot_korr.envs import FurnitureEnvConfig, make_vector_env
     from lerobot_korr.policy.configuration_korr import KORRConfig
     from lerobot_korr.policy.modeling_korr import KORRPolicy

@@ -30,6 +30,9 @@ class FurnitureEnvConfig(EnvConfig):
     disturbance: bool = False
     # Episode cap in control steps; None takes the task's (700 for one_leg).
     episode_length: int | None = None
+    # End an episode as a failure once it can no longer succeed (a needed part out of reach, a tabletop
+    # upside down): training rollouts only; evaluations keep the full cap (docs/world.md#early-failure).
+    early_failure: bool = False
     # "state" (agent_pos + environment_state) or "pixels_state" (adds a camera image).
     obs_type: str = "state"
     render_mode: str = "rgb_array"
@@ -91,6 +94,7 @@ class FurnitureEnvConfig(EnvConfig):
             "observation_width": self.observation_width,
             "observation_height": self.observation_height,
             "render_quality": self.render_quality,
+            "early_failure": self.early_failure,
         }
 
     def create_envs(

@@ -17,6 +17,10 @@ Observation (dict):
 
 `info["is_success"]` is set on every step; reward is sparse, the task's (1.0 on the step each assembly is
 first completed); success terminates.
+
+`early_failure=True` (off by default; for training, never for evaluation) also terminates, as a failure,
+an episode that can no longer succeed (`Task.failure_reason`: a part needed for success flung out of
+reach, a tabletop upside down), with `info["early_failure"]` naming why.
 """
 
 from __future__ import annotations
@@ -61,6 +65,7 @@ class FurnitureEnv(gym.Env):
         episode_length: int | None = None,
         camera: str = "front",
         render_quality: str = "fast",
+        early_failure: bool = False,
     ):
         check_render_quality(render_quality)
         if obs_type not in OBS_TYPES:
@@ -70,6 +75,7 @@ class FurnitureEnv(gym.Env):
         self.furniture_task = make_task(task)
         self.level = get_level(randomness)
         self.disturbance = bool(disturbance)
+        self.early_failure = bool(early_failure)
         self.obs_type = obs_type
         self.render_mode = render_mode
         self.width, self.height = observation_width, observation_height
@@ -143,9 +149,15 @@ class FurnitureEnv(gym.Env):
             info["physics_unstable"] = True
             mujoco.mj_resetData(model, data)
             mujoco.mj_forward(model, data)
+        failed = False
+        if self.early_failure and not (success or unstable):
+            reason = self.furniture_task.failure_reason(WORKSPACE_LOW, WORKSPACE_HIGH)
+            if reason is not None:
+                info["early_failure"] = reason
+                failed = True
         # A diverged episode terminates as a failure: it is no time limit, and its reset state is no
         # successor to bootstrap a value from.
-        terminated = success or unstable
+        terminated = success or unstable or failed
         truncated = (self._steps >= self.episode_length) and not unstable
         return self._observation(), self.furniture_task.reward(success), terminated, truncated, info
 

@@ -10,11 +10,16 @@ Semantics follow gymnasium's SAME_STEP autoreset (what LeRobot uses): where an e
 returned observation already belongs to the next episode, `info["final_obs"]` holds the finished
 episode's last observation and `info["final_info"]["is_success"]` its success (rows valid where
 `info["_final_obs"]` is set).
+
+Groups (`split_groups`): without `step_in_caller`, the worker processes can be split into groups that
+step apart from each other (`EnvGroup.step_async` / `step_wait`), so that a rollout decides the actions of
+one group while another group's physics runs (`lerobot_korr/rl/rollout.py`, `overlap=True`).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import multiprocessing.connection
 import os
 import signal
 import traceback
@@ -31,6 +36,37 @@ EnvFactory = Callable[[], gym.Env]
 
 def _stack(obs_list: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {k: np.stack([o[k] for o in obs_list]) for k in obs_list[0]}
+
+
+def _merge_steps(results: Sequence[tuple]) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict]:
+    """The slices' step results, in slice order, as one vector step's (obs, rewards, terminated,
+    truncated, info) with gymnasium's same-step autoreset keys."""
+    obs = {k: np.concatenate([r[0][k] for r in results]) for k in results[0][0]}
+    rewards = np.concatenate([r[1] for r in results])
+    terminated = np.concatenate([r[2] for r in results])
+    truncated = np.concatenate([r[3] for r in results])
+    success = np.concatenate([r[4] for r in results])
+    final_obs = {k: np.concatenate([r[5][k] for r in results]) for k in results[0][5]}
+    done = terminated | truncated
+    info = {
+        "is_success": success,
+        "final_obs": final_obs,
+        "_final_obs": done,
+        "final_info": {"is_success": success & done},
+        "_final_info": done,
+    }
+    return obs, rewards, terminated, truncated, info
+
+
+def _check_actions(actions: np.ndarray, num_envs: int) -> np.ndarray:
+    actions = np.asarray(actions, dtype=np.float32)
+    if actions.ndim != 2 or actions.shape[0] != num_envs:
+        raise ValueError(f"expected actions of shape ({num_envs}, action_dim), got {actions.shape}")
+    bad = np.flatnonzero(~np.isfinite(actions).all(axis=1))
+    if bad.size:
+        # Checked before any env moves, so a bad batch leaves every episode where it was.
+        raise ValueError(f"action contains NaN or infinite values for envs {bad.tolist()}")
+    return actions
 
 
 class _EnvSlice:
@@ -146,6 +182,7 @@ class BatchedVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.closed = False
+        self._groups: list[EnvGroup] = []
 
         n_slices = max(self.num_workers, 1)
         bounds = np.linspace(0, self.num_envs, n_slices + 1).round().astype(int)
@@ -195,6 +232,7 @@ class BatchedVectorEnv(VectorEnv):
         return results + [self._unwrap(reply) for reply in replies]
 
     def reset(self, *, seed: int | Sequence[int | None] | None = None, options: dict | None = None):
+        self._check_no_group_in_flight("reset")
         if seed is None or isinstance(seed, int | np.integer):
             seeds = [None if seed is None else int(seed) + i for i in range(self.num_envs)]
         else:
@@ -206,31 +244,39 @@ class BatchedVectorEnv(VectorEnv):
         return obs, {"is_success": np.concatenate([r[1] for r in results])}
 
     def step(self, actions: np.ndarray):
-        actions = np.asarray(actions, dtype=np.float32)
-        if actions.ndim != 2 or actions.shape[0] != self.num_envs:
-            raise ValueError(f"expected actions of shape ({self.num_envs}, action_dim), got {actions.shape}")
-        bad = np.flatnonzero(~np.isfinite(actions).all(axis=1))
-        if bad.size:
-            # Checked before any env moves, so a bad batch leaves every episode where it was.
-            raise ValueError(f"action contains NaN or infinite values for envs {bad.tolist()}")
-        results = self._broadcast("step", [actions[sl] for sl in self._slices])
-        obs = {k: np.concatenate([r[0][k] for r in results]) for k in results[0][0]}
-        rewards = np.concatenate([r[1] for r in results])
-        terminated = np.concatenate([r[2] for r in results])
-        truncated = np.concatenate([r[3] for r in results])
-        success = np.concatenate([r[4] for r in results])
-        final_obs = {k: np.concatenate([r[5][k] for r in results]) for k in results[0][5]}
-        done = terminated | truncated
-        info = {
-            "is_success": success,
-            "final_obs": final_obs,
-            "_final_obs": done,
-            "final_info": {"is_success": success & done},
-            "_final_info": done,
-        }
-        return obs, rewards, terminated, truncated, info
+        self._check_no_group_in_flight("step")
+        actions = _check_actions(actions, self.num_envs)
+        return _merge_steps(self._broadcast("step", [actions[sl] for sl in self._slices]))
+
+    def split_groups(self, n_groups: int = 2) -> list[EnvGroup]:
+        """The envs in `n_groups` groups of whole worker processes (contiguous env ranges, in order) that
+        step independently of each other; needs every env in a subprocess (`step_in_caller=False`), and a
+        worker at least in each group. While a group is in flight, `step`, `reset` and `call` are refused."""
+        if self._local is not None:
+            raise ValueError(
+                "split_groups needs every env in a worker process (step_in_caller=False, e.g. "
+                "make_vector_env(..., overlap=True)): the calling process decides while the groups step"
+            )
+        if not 1 <= n_groups <= len(self._conns):
+            raise ValueError(
+                f"split_groups({n_groups}) needs 1 to {len(self._conns)} groups (a worker process at least "
+                f"in each; this env has {len(self._conns)})"
+            )
+        bounds = np.linspace(0, len(self._conns), n_groups + 1).round().astype(int)
+        groups = [
+            EnvGroup(self, self._slices[a:b], self._conns[a:b])
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+        ]
+        self._groups.extend(groups)
+        return groups
+
+    def _check_no_group_in_flight(self, what: str) -> None:
+        stepping = sum(g.in_flight for g in self._groups)
+        if stepping:
+            raise RuntimeError(f"{what} while {stepping} env group(s) are stepping: step_wait first")
 
     def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+        self._check_no_group_in_flight(f"call({name!r})")
         results = self._broadcast("call", [(name, args, kwargs)] * len(self._slices))
         return tuple(x for r in results for x in r)
 
@@ -244,6 +290,9 @@ class BatchedVectorEnv(VectorEnv):
         if getattr(self, "closed", True):
             return
         self.closed = True
+        # A group still stepping answers first; its reply is read so that the close command's comes next.
+        for group in getattr(self, "_groups", ()):
+            group.drain()
         if getattr(self, "_local", None) is not None:
             self._local.close()
         for conn, proc in zip(self._conns, self._procs, strict=True):
@@ -259,6 +308,75 @@ class BatchedVectorEnv(VectorEnv):
             conn.close()
 
 
+class EnvGroup:
+    """Some of a `BatchedVectorEnv`'s worker processes, stepped apart from the others (`split_groups`).
+
+    `envs` is its range of env indices; `step_async(actions)` sends the actions of those envs (rows in
+    `envs` order) and returns at once; `step_wait()` returns that step's (obs, rewards, terminated,
+    truncated, info) for them, as `BatchedVectorEnv.step` would; `ready()` says whether it would return
+    without waiting; `connections` are the pipes to wait on (`wait_for_groups`).
+    """
+
+    def __init__(self, vec: BatchedVectorEnv, slices: Sequence[slice], conns: Sequence[Any]) -> None:
+        self.vec = vec
+        self.envs = range(slices[0].start, slices[-1].stop)
+        self._offsets = [(sl.start - self.envs.start, sl.stop - self.envs.start) for sl in slices]
+        self.connections = list(conns)
+        self.in_flight = False
+
+    @property
+    def num_envs(self) -> int:
+        return len(self.envs)
+
+    def _name(self) -> str:
+        return f"envs {self.envs.start}-{self.envs.stop - 1}"
+
+    def step_async(self, actions: np.ndarray) -> None:
+        if self.in_flight:
+            raise RuntimeError(f"{self._name()} are already stepping: step_wait first")
+        if self.vec.closed:
+            raise RuntimeError("the vector env is closed")
+        actions = _check_actions(actions, self.num_envs)
+        for conn, (a, b) in zip(self.connections, self._offsets, strict=True):
+            conn.send(("step", actions[a:b]))
+        self.in_flight = True
+
+    def ready(self) -> bool:
+        return self.in_flight and all(conn.poll() for conn in self.connections)
+
+    def step_wait(self) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict]:
+        if not self.in_flight:
+            raise RuntimeError(f"{self._name()} are not stepping: step_async first")
+        # Every worker of the group answers before a failure is raised, so the pipes stay in step.
+        replies = [conn.recv() for conn in self.connections]
+        self.in_flight = False
+        return _merge_steps([self.vec._unwrap(reply) for reply in replies])
+
+    def drain(self) -> None:
+        """Read and drop the replies of a step in flight (closing, or leaving after an error elsewhere)."""
+        if not self.in_flight:
+            return
+        self.in_flight = False
+        for conn in self.connections:
+            try:
+                conn.recv()
+            except (EOFError, OSError):
+                pass
+
+
+def wait_for_groups(
+    groups: Sequence[EnvGroup], others: Sequence[Any] = (), timeout: float | None = None
+) -> None:
+    """Block until a reply of an in-flight group arrives or one of the `others` connections (a thread's
+    completion pipe, say) is readable, or `timeout` seconds pass; at once if a group is `ready()`. A group
+    of several workers may still be short of replies: the caller checks `ready()` again."""
+    if any(g.ready() for g in groups):
+        return
+    pending = [conn for g in groups if g.in_flight for conn in g.connections if not conn.poll()]
+    if pending or others:
+        multiprocessing.connection.wait([*pending, *others], timeout=timeout)
+
+
 class FurnitureEnvFactory:
     """A picklable env constructor (worker processes are started fresh, so lambdas would not travel)."""
 
@@ -271,14 +389,23 @@ class FurnitureEnvFactory:
         return FurnitureEnv(**self.kwargs)
 
 
-def make_vector_env(env_cfg, num_envs: int, num_workers: int | None = None) -> BatchedVectorEnv:
+def make_vector_env(
+    env_cfg, num_envs: int, num_workers: int | None = None, overlap: bool = False
+) -> BatchedVectorEnv:
     """`num_envs` furniture envs from a `FurnitureEnvConfig` over `num_workers` processes (the caller
-    included); `num_workers` defaults to all cores."""
-    import os
-
+    included); `num_workers` defaults to all cores. With `overlap` all `num_workers` are subprocesses and
+    the caller only decides, so that the env splits into groups (`split_groups`) whose physics runs while
+    the caller computes another group's actions; that needs 2 workers and 2 envs at least."""
     if num_envs < 1:
         raise ValueError(f"num_envs must be at least 1, got {num_envs}")
     workers = (os.cpu_count() or 1) if num_workers is None else num_workers
+    if overlap and min(workers, num_envs) < 2:
+        raise ValueError(
+            f"overlap needs 2 env worker processes and 2 envs at least (a group each), got "
+            f"num_workers={workers} and num_envs={num_envs}"
+        )
     return BatchedVectorEnv(
-        [FurnitureEnvFactory(env_cfg.gym_kwargs) for _ in range(num_envs)], num_workers=workers
+        [FurnitureEnvFactory(env_cfg.gym_kwargs) for _ in range(num_envs)],
+        num_workers=workers,
+        step_in_caller=not overlap,
     )

@@ -14,6 +14,7 @@ restarts single sub-envs. Everything it returns lives in the base's normalized s
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -25,6 +26,7 @@ from typing import Any
 
 import huggingface_hub.constants as hub_constants
 import torch
+from diffusers import DPMSolverMultistepScheduler
 from huggingface_hub import snapshot_download
 from huggingface_hub.constants import CONFIG_NAME, SAFETENSORS_SINGLE_FILE
 from huggingface_hub.errors import (
@@ -48,6 +50,10 @@ from lerobot.utils.constants import (
 from safetensors import SafetensorError, safe_open
 from torch import Tensor, nn
 
+# The samplers a diffusion base can run with on its own weights, and those whose step adds no noise (so a
+# fixed starting noise makes the chunk a function of the observation history).
+NOISE_SCHEDULERS = ("DDPM", "DDIM", "DPMSolver++")
+DETERMINISTIC_NOISE_SCHEDULERS = ("DDIM", "DPMSolver++")
 # Policy types whose `predict_action_chunk` we know how to feed from outside their own queues.
 # Diffusion takes (B, n_obs_steps, ...) observation histories, the others a single (B, ...) observation.
 SUPPORTED_BASE_TYPES = ("diffusion", "act")
@@ -283,6 +289,45 @@ def _check_weights(policy: nn.Module, directory: Path) -> None:
         )
 
 
+class _ClippedDPMSolver(DPMSolverMultistepScheduler):
+    """DPM-Solver++ whose x0 prediction is clipped to [-r, r] at every step, as DDPM's and DDIM's
+    `clip_sample` do for the base in training and in LeRobot's sampling. diffusers' own `thresholding` is
+    dynamic (it divides by a per-sample quantile when that exceeds 1), which is another function."""
+
+    clip_range: float = 1.0
+
+    def _threshold_sample(self, sample: Tensor) -> Tensor:
+        return sample.clamp(-self.clip_range, self.clip_range)
+
+
+def dpm_solver_scheduler(config: PreTrainedConfig) -> DPMSolverMultistepScheduler:
+    """diffusers' multistep DPM-Solver++ (2nd order, deterministic) on a diffusion base's own training
+    schedule: its beta schedule, prediction type and x0 clipping, so it samples the same weights."""
+    if config.num_inference_steps is not None and config.num_inference_steps >= config.num_train_timesteps:
+        # Its step divides by the log-SNR gap between neighbouring timesteps; at every training timestep of
+        # a capped cosine schedule that gap at the top is degenerate and the chunk comes out NaN.
+        raise ValueError(
+            f"base_noise_scheduler='DPMSolver++' needs base_num_inference_steps below the base's "
+            f"{config.num_train_timesteps} training timesteps, got {config.num_inference_steps}"
+        )
+    scheduler = _ClippedDPMSolver(
+        num_train_timesteps=config.num_train_timesteps,
+        beta_start=config.beta_start,
+        beta_end=config.beta_end,
+        beta_schedule=config.beta_schedule,
+        prediction_type=config.prediction_type,
+        algorithm_type="dpmsolver++",
+        solver_order=2,
+        thresholding=bool(config.clip_sample),
+        # LeRobot's DDPM and DDIM space their timesteps "leading" (diffusers' default for both); the same
+        # spacing here, which also came nearer DDIM at all 100 timesteps than "linspace" did
+        # (results/bench_base_samplers_2core.txt).
+        timestep_spacing="leading",
+    )
+    scheduler.clip_range = float(config.clip_sample_range)
+    return scheduler
+
+
 class FrozenBase(nn.Module):
     """A LeRobot chunking policy, frozen and run per sub-env in its own normalized spaces.
 
@@ -292,6 +337,9 @@ class FrozenBase(nn.Module):
         state(normalized, frame) -> (B, state_dim)           the state-like inputs, flat, `state_keys` order
         unnormalize(action) / normalize_action(action)       the base's own action post-/pre-processing
         reset(env_ids)                                       restart the queues of all or some sub-envs
+        queue_state() / set_queue_state(state)              swap all sub-envs' queues (groups of envs)
+        chunk_request(normalized) / provide_chunk(rows, chunk)   the next `actions` call's base query,
+                                                             to compute elsewhere (another thread)
 
     `policy` is the LeRobot policy itself (eval mode, no gradients, ever), `config` its config, and
     `preprocessor` / `postprocessor` the processors saved with it.
@@ -306,10 +354,10 @@ class FrozenBase(nn.Module):
         initial_noise: str = "random",
         noise_seed: int = 0,
     ) -> None:
-        """`num_inference_steps` and `noise_scheduler` ("DDPM"/"DDIM") override a diffusion base's sampler on
-        the same weights; `initial_noise="fixed"` starts every chunk from one noise tensor drawn with
-        `noise_seed` and "zero" from zeros (both deterministic with DDIM), "random" from fresh noise as
-        LeRobot does."""
+        """`num_inference_steps` and `noise_scheduler` ("DDPM", "DDIM" or "DPMSolver++", see
+        `NOISE_SCHEDULERS`) override a diffusion base's sampler on the same weights; `initial_noise="fixed"`
+        starts every chunk from one noise tensor drawn with `noise_seed` and "zero" from zeros (both
+        deterministic with DDIM or DPM-Solver++), "random" from fresh noise as LeRobot does."""
         super().__init__()
         directory = Path(directory)
         config = PreTrainedConfig.from_pretrained(directory)
@@ -318,25 +366,36 @@ class FrozenBase(nn.Module):
         config.pretrained_path = directory
         overrides = (("num_inference_steps", num_inference_steps), ("noise_scheduler_type", noise_scheduler))
         for name, value in overrides:
-            if value is None:
-                continue
-            if not hasattr(config, name):
+            if value is not None and not hasattr(config, name):
                 raise ValueError(
                     f"base_{name.removesuffix('_type')} is set but the base policy ({config.type}) "
                     f"has no {name}"
                 )
-            setattr(config, name, value)
+        if noise_scheduler is not None and noise_scheduler not in NOISE_SCHEDULERS:
+            raise ValueError(
+                f"base_noise_scheduler must be one of {NOISE_SCHEDULERS}, got {noise_scheduler!r}"
+            )
+        if num_inference_steps is not None:
+            config.num_inference_steps = num_inference_steps
+        sampler = noise_scheduler or getattr(config, "noise_scheduler_type", None)
         if initial_noise not in ("random", "fixed", "zero"):
             raise ValueError(f"base_initial_noise must be 'random', 'fixed' or 'zero', got {initial_noise!r}")
-        if initial_noise != "random" and getattr(config, "noise_scheduler_type", None) != "DDIM":
+        if initial_noise != "random" and sampler not in DETERMINISTIC_NOISE_SCHEDULERS:
             raise ValueError(
-                f"base_initial_noise={initial_noise!r} needs a DDIM sampler, but the base ({config.type}) "
-                f"samples with {getattr(config, 'noise_scheduler_type', None)!r}: "
-                "pass base_noise_scheduler='DDIM'"
+                f"base_initial_noise={initial_noise!r} needs a DDIM sampler or DPMSolver++ (a deterministic "
+                f"one), but the base ({config.type}) samples with {sampler!r}: "
+                "pass base_noise_scheduler='DDIM' or 'DPMSolver++'"
             )
+        # LeRobot builds only its own two schedulers (and its config refuses others), so DPM-Solver++ is
+        # swapped in after loading; the config keeps the name so that `base_config` says what runs.
+        if noise_scheduler in ("DDPM", "DDIM"):
+            config.noise_scheduler_type = noise_scheduler
 
         policy = get_policy_class(config.type).from_pretrained(directory, config=config)
         _check_weights(policy, directory)
+        if noise_scheduler == "DPMSolver++":
+            policy.diffusion.noise_scheduler = dpm_solver_scheduler(config)
+            config.noise_scheduler_type = noise_scheduler
         policy.eval()
         policy.requires_grad_(False)
         self.policy = policy
@@ -379,6 +438,8 @@ class FrozenBase(nn.Module):
         self._preprocessor_device: torch.device | None = None
         # Which sub-envs' last `actions` call started a new chunk (held exploration noise follows it).
         self.chunk_started: Tensor | None = None
+        # A chunk computed elsewhere for the next `actions` call (`provide_chunk`): (rows, chunk).
+        self._provided: tuple[Tensor, Tensor] | None = None
         self.reset()
 
     def train(self, mode: bool = True) -> FrozenBase:
@@ -498,6 +559,7 @@ class FrozenBase(nn.Module):
             self._chunk_index = None
             self._history = {}
             self._fresh = None
+            self._provided = None
             return
         ids = torch.as_tensor(env_ids, dtype=torch.long).flatten().to(self._chunk_index.device)
         if ids.numel() and (ids.min() < 0 or ids.max() >= self._chunk_index.shape[0]):
@@ -505,42 +567,117 @@ class FrozenBase(nn.Module):
         self._chunk_index[ids] = self.n_action_steps
         self._fresh[ids] = True
 
-    def _update_history(self, normalized: dict[str, Tensor], batch_size: int, device: torch.device) -> None:
-        if self._chunk is None or self._chunk.shape[0] != batch_size or self._chunk.device != device:
-            self._chunk = torch.zeros(batch_size, self.n_action_steps, self.action_dim, device=device)
-            self._chunk_index = torch.full(
-                (batch_size,), self.n_action_steps, dtype=torch.long, device=device
-            )
-            self._fresh = torch.ones(batch_size, dtype=torch.bool, device=device)
-            self._history = {}
-        if not self.takes_history:
-            self._history = {k: normalized[k] for k in self.input_keys}
-            self._fresh.zero_()
+    def queue_state(self) -> dict[str, Any]:
+        """Every sub-env's chunk queue and observation history, to put back with `set_queue_state`: a loop
+        that steps groups of envs apart keeps one state per group and swaps it in for the group's calls."""
+        return {
+            "chunk": self._chunk,
+            "chunk_index": self._chunk_index,
+            "history": self._history,
+            "fresh": self._fresh,
+            "chunk_started": self.chunk_started,
+            "provided": self._provided,
+        }
+
+    def set_queue_state(self, state: dict[str, Any] | None) -> None:
+        """Put back a `queue_state()`; None is the state after `reset()` (every queue empty)."""
+        if state is None:
+            self.reset()
+            self.chunk_started = None
             return
-        fresh = self._fresh
+        self._chunk, self._chunk_index = state["chunk"], state["chunk_index"]
+        self._history, self._fresh = state["history"], state["fresh"]
+        self.chunk_started, self._provided = state["chunk_started"], state["provided"]
+
+    def _next_history(
+        self, normalized: dict[str, Tensor], batch_size: int, device: torch.device
+    ) -> tuple[Tensor, Tensor, Tensor, dict[str, Tensor]]:
+        """(chunk, chunk_index, fresh, history) after this observation, without changing the queues (new
+        tensors where they change; the chunk and its index are the queues' own unless they start over)."""
+        chunk, chunk_index, fresh, previous = self._chunk, self._chunk_index, self._fresh, self._history
+        if chunk is None or chunk.shape[0] != batch_size or chunk.device != device:
+            chunk = torch.zeros(batch_size, self.n_action_steps, self.action_dim, device=device)
+            chunk_index = torch.full((batch_size,), self.n_action_steps, dtype=torch.long, device=device)
+            fresh = torch.ones(batch_size, dtype=torch.bool, device=device)
+            previous = {}
+        if not self.takes_history:
+            history = {k: normalized[k] for k in self.input_keys}
+            return chunk, chunk_index, torch.zeros_like(fresh), history
+        history = {}
         for key in self.input_keys:
             current = normalized[key]
-            previous = self._history.get(key)
+            before = previous.get(key)
             if self.n_obs_steps == 1:
-                history = current.unsqueeze(1)
-            elif previous is None:
-                history = current.unsqueeze(1).expand(-1, self.n_obs_steps, *current.shape[1:]).clone()
+                frames = current.unsqueeze(1)
+            elif before is None:
+                frames = current.unsqueeze(1).expand(-1, self.n_obs_steps, *current.shape[1:]).clone()
             else:
-                history = torch.cat([previous[:, 1:], current.unsqueeze(1)], dim=1)
+                frames = torch.cat([before[:, 1:], current.unsqueeze(1)], dim=1)
                 # A sub-env that just reset starts its history with copies of its first observation (as
                 # LeRobot's `populate_queues` does), not with the previous episode's frames.
                 if bool(fresh.any()):
-                    history[fresh] = current[fresh].unsqueeze(1).expand_as(history[fresh])
-            self._history[key] = history
-        self._fresh.zero_()
+                    frames[fresh] = current[fresh].unsqueeze(1).expand_as(frames[fresh])
+            history[key] = frames
+        return chunk, chunk_index, torch.zeros_like(fresh), history
 
-    def _predict_chunk(self, inputs: dict[str, Tensor], noise: Tensor | None) -> Tensor:
+    def _update_history(self, normalized: dict[str, Tensor], batch_size: int, device: torch.device) -> None:
+        self._chunk, self._chunk_index, self._fresh, self._history = self._next_history(
+            normalized, batch_size, device
+        )
+
+    def chunk_request(self, normalized: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]] | None:
+        """The base query the next `actions(normalized)` call would make: (rows, their base inputs), or
+        None when no sub-env needs a new chunk; the queues are not touched. Compute the chunk with
+        `predict_chunk(inputs)` (in another thread if you like) and hand it over with `provide_chunk`."""
+        batch_size = normalized[self.state_keys[0]].shape[0]
+        device = normalized[self.state_keys[0]].device
+        _, chunk_index, _, history = self._next_history(normalized, batch_size, device)
+        need = chunk_index >= self.n_action_steps
+        if not bool(need.any()):
+            return None
+        rows = need.nonzero().flatten()
+        return rows, {k: v[rows] for k, v in history.items()}
+
+    def provide_chunk(self, rows: Tensor, chunk: Tensor) -> None:
+        """A chunk for `rows` (from `chunk_request`) that the next `actions` call uses instead of running
+        the base; that call fails if its rows differ."""
+        self._provided = (rows, chunk)
+
+    def predict_chunk(
+        self, inputs: dict[str, Tensor], noise: Tensor | None = None, sampler: nn.Module | None = None
+    ) -> Tensor:
+        """Normalized base chunk (b, n_action_steps, A) for base inputs (histories for a history base), with
+        the configured sampler and starting noise; touches no queue. `sampler` is a `thread_sampler()`, for
+        calls from several threads at once."""
+        return self._predict_chunk(inputs, noise, sampler)
+
+    def thread_sampler(self) -> nn.Module:
+        """The base policy with a sampler state of its own on the same (shared) weights, for one thread
+        that predicts chunks beside others (`predict_chunk(..., sampler=)`): diffusers' schedulers keep
+        their timesteps (and DPM-Solver++ its previous model outputs) on the scheduler object, so two
+        concurrent samplings on one would mix their steps. Other base types keep no such state."""
+        policy = self.policy
+        diffusion = getattr(policy, "diffusion", None)
+        scheduler = getattr(diffusion, "noise_scheduler", None)
+        if scheduler is None:
+            return policy
+        # Shallow copies: the new module dicts hold the very same sub-modules (the U-Net's parameters are
+        # not copied); only the scheduler, a plain attribute, is the copy's own.
+        own_diffusion = copy.copy(diffusion)
+        own_diffusion.noise_scheduler = copy.deepcopy(scheduler)
+        own_policy = copy.copy(policy)
+        own_policy._modules = {**policy._modules, "diffusion": own_diffusion}
+        return own_policy
+
+    def _predict_chunk(
+        self, inputs: dict[str, Tensor], noise: Tensor | None, sampler: nn.Module | None = None
+    ) -> Tensor:
         """Normalized base action chunk (b, n_action_steps, A) for the base's (history) inputs."""
         if noise is None and self.fixed_noise is not None:
             rows = next(iter(inputs.values())).shape[0]
             noise = self.fixed_noise.to(self.device).unsqueeze(0).expand(rows, -1, -1)
         kwargs = {"noise": noise} if noise is not None else {}
-        chunk = self.policy.predict_action_chunk(dict(inputs), **kwargs)
+        chunk = (sampler or self.policy).predict_action_chunk(dict(inputs), **kwargs)
         if chunk.ndim != 3 or chunk.shape[1] < self.n_action_steps:
             raise RuntimeError(
                 f"the base policy returned a chunk of shape {tuple(chunk.shape)}, expected "
@@ -558,12 +695,25 @@ class FrozenBase(nn.Module):
         self._update_history(normalized, batch_size, device)
         need = self._chunk_index >= self.n_action_steps
         self.chunk_started = need.clone()
+        provided, self._provided = self._provided, None
         if bool(need.any()):
             rows = need.nonzero().flatten()
-            inputs = {k: v[rows] for k, v in self._history.items()}
-            sub_noise = noise[rows] if noise is not None else None
-            self._chunk[rows] = self._predict_chunk(inputs, sub_noise)
+            if provided is not None:
+                if not torch.equal(provided[0].to(rows.device), rows):
+                    raise RuntimeError(
+                        f"provide_chunk gave rows {provided[0].tolist()}, but sub-envs {rows.tolist()} "
+                        "need a chunk"
+                    )
+                chunk = provided[1].to(self._chunk.device)
+            else:
+                inputs = {k: v[rows] for k, v in self._history.items()}
+                chunk = self._predict_chunk(inputs, noise[rows] if noise is not None else None)
+            self._chunk[rows] = chunk
             self._chunk_index[rows] = 0
+        elif provided is not None:
+            raise RuntimeError(
+                f"provide_chunk gave rows {provided[0].tolist()}, but no sub-env needs a chunk"
+            )
         actions = self._chunk[torch.arange(batch_size, device=device), self._chunk_index]
         self._chunk_index += 1
         return actions

@@ -15,10 +15,13 @@ from lerobot.optim import AdamConfig
 DYNAMICS_CHOICES = ("koopman", "none", "mlp")
 KOOPMAN_OPERATOR_CHOICES = ("free", "stable")
 ACTIVATION_CHOICES = ("relu", "tanh", "gelu", "elu")
-BASE_NOISE_SCHEDULER_CHOICES = ("DDPM", "DDIM")
+BASE_NOISE_SCHEDULER_CHOICES = ("DDPM", "DDIM", "DPMSolver++")
+# Samplers whose step adds no noise: with a fixed starting noise the base is deterministic.
+BASE_DETERMINISTIC_SCHEDULERS = ("DDIM", "DPMSolver++")
 BASE_INITIAL_NOISE_CHOICES = ("random", "fixed", "zero")
 EXPLORATION_NOISE_CHOICES = ("step", "chunk")
 CRITIC_INPUT_CHOICES = ("state", "state_base_action")
+RESIDUAL_SQUASH_CHOICES = ("none", "tanh")
 
 
 @PreTrainedConfig.register_subclass("korr")
@@ -35,13 +38,15 @@ class KORRConfig(PreTrainedConfig):
             so a saved `korr` checkpoint always pins the exact base it was refined on. Ignored for local dirs.
         base_num_inference_steps: overrides the base's diffusion `num_inference_steps` (speed knob);
             `None` keeps the base's own value.
-        base_noise_scheduler: "DDPM" or "DDIM" replaces the diffusion base's sampler on the same weights
-            (DDIM's step is deterministic, eta = 0); `None` keeps the base's own.
+        base_noise_scheduler: "DDPM", "DDIM" or "DPMSolver++" replaces the diffusion base's sampler on the
+            same weights; `None` keeps the base's own. DDIM's step is deterministic (eta = 0); "DPMSolver++"
+            is diffusers' 2nd-order multistep DPM-Solver++ on the base's own beta schedule, prediction type
+            and x0 clipping, also deterministic, and nearer DDIM-100's chunk at few steps (docs/speed.md).
         base_initial_noise: "random" draws each chunk's starting noise afresh, as LeRobot does; "fixed"
             starts every chunk of every sub-env from one noise tensor drawn with `base_noise_seed`, so
             with DDIM the base is a deterministic function of its inputs (the same chunk for the same
             observation history); "zero" starts every chunk from zeros (the distribution's centre).
-            DDPM adds fresh noise at every denoising step, so "fixed" and "zero" need DDIM.
+            DDPM adds fresh noise at every denoising step, so "fixed" and "zero" need DDIM or DPMSolver++.
             Refinement and evaluation read these from the save, so a refined policy runs its base as
             it was trained.
 
@@ -71,6 +76,12 @@ class KORRConfig(PreTrainedConfig):
         init_log_std_per_dim: one log std per action dimension instead of `init_log_std` (empty: all equal).
         residual_action_dims: the action dimensions the residual acts on (mean and noise; the others stay
             the base's and add nothing to log-probabilities); empty means all of them.
+        residual_squash: "none" (the actor's mean is the residual: PPO's Gaussian around an unbounded mean)
+            or "tanh" (the mean is tanh(mu), so the executed action is a_base + action_scale * tanh(mu), at
+            most `action_scale` from the base on every dimension): the off-policy learner's actor
+            (`lerobot-korr-train --algorithm=td3`, as ResFiT's). Everything that acts (training rollouts,
+            evaluation, `select_action`, `predict_action_chunk`) goes through the same mean, and a save
+            records the field, so a refined policy acts the same way whichever algorithm trained it.
         exploration_noise: "step" samples the residual's Gaussian noise afresh at every step; "chunk" holds
             one draw per sub-env for the base chunk it was drawn in, fresh when the base starts a new chunk.
             The arm's servos track per-step jitter at ~0.7 of its size and a target held over a chunk at
@@ -114,6 +125,7 @@ class KORRConfig(PreTrainedConfig):
     init_log_std_per_dim: tuple[float, ...] = ()
     residual_action_dims: tuple[int, ...] = ()
     exploration_noise: str = "step"
+    residual_squash: str = "none"
     learn_std: bool = False
     actor_hidden_size: int = 256
     actor_num_layers: int = 2
@@ -164,15 +176,19 @@ class KORRConfig(PreTrainedConfig):
             "base_initial_noise": BASE_INITIAL_NOISE_CHOICES,
             "exploration_noise": EXPLORATION_NOISE_CHOICES,
             "critic_input": CRITIC_INPUT_CHOICES,
+            "residual_squash": RESIDUAL_SQUASH_CHOICES,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 problems.append(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if self.base_initial_noise != "random" and self.base_noise_scheduler != "DDIM":
+        if (
+            self.base_initial_noise != "random"
+            and self.base_noise_scheduler not in BASE_DETERMINISTIC_SCHEDULERS
+        ):
             problems.append(
-                f"base_initial_noise={self.base_initial_noise!r} needs base_noise_scheduler='DDIM' (got "
-                f"{self.base_noise_scheduler!r}): DDPM adds fresh noise at every denoising step, so a fixed "
-                "starting noise does not make the base deterministic"
+                f"base_initial_noise={self.base_initial_noise!r} needs base_noise_scheduler='DDIM' or "
+                f"'DPMSolver++' (got {self.base_noise_scheduler!r}): DDPM adds fresh noise at every "
+                "denoising step, so a fixed starting noise does not make the base deterministic"
             )
         self.init_log_std_per_dim = tuple(float(v) for v in self.init_log_std_per_dim)
         if any(v != v or abs(v) == float("inf") for v in self.init_log_std_per_dim):

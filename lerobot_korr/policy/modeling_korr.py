@@ -9,8 +9,8 @@ sees [x_t, a_base_t]) and `"mlp"` is ResiP with a non-linear dynamics model (it 
 and stepping the base checkpoint), the residual (`residual.py`: actor, critic and dynamics, `koopman.py`)
 and the Hub card (`card.py`).
 
-API contract for the PPO trainer
-================================
+API contract for the trainers (PPO and the off-policy TD3)
+==========================================================
 All tensors are batched over sub-envs (B). "Normalized" means the base policy's normalized spaces, as
 produced by the base checkpoint's own saved pre-processor; the residual, critic and dynamics all live there.
 
@@ -38,6 +38,12 @@ state_dim = 58). Images are never part of x.
         V(x), or V(x, a_base) with `critic_input="state_base_action"`.
     policy.executed_action(a_base, residual) -> Tensor (B, A)
         Normalized a_exe = a_base + config.action_scale * residual.
+    policy.residual_mean(x, a_base) -> Tensor (B, A)
+        The actor's mean residual; tanh(mu) with `residual_squash="tanh"` (the off-policy actor). Every
+        acting path above starts from it, so a save acts alike whichever algorithm trained it.
+    policy.fresh_inputs(observation) -> (x, a_base) / policy.fresh_chunk_actions(history) -> (B, A)
+        The first action of a fresh base chunk at an observation (or a normalized observation history),
+        the queues untouched: the off-policy learner's bootstrap at a truncation and its demo relabelling.
     policy.unnormalize_action(a_norm) -> Tensor (B, A)
         Normalized action -> raw env action with the base's own post-processor (returned on CPU, where
         LeRobot's post-processors put actions).
@@ -278,6 +284,35 @@ class KORRPolicy(PreTrainedPolicy):
         """(state_vector, base_action) of a raw observation with one pass of the base pre-processor."""
         normalized = self.frozen_base.normalize(observation)
         return self._state(normalized), self.frozen_base.actions(normalized)
+
+    def normalized_state(self, normalized: dict[str, Tensor], frame: int | None = None) -> Tensor:
+        """x (B, state_dim) of inputs the base's pre-processor already normalized (`frame` picks one step
+        of (B, T, D) inputs), clipped as `state_vector` clips."""
+        return self._state(normalized, frame)
+
+    @torch.no_grad()
+    def fresh_inputs(self, observation: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """(x, a_base) of a raw observation with a_base the first action of a fresh base chunk there (a
+        history base sees the observation repeated); the queues are untouched. The off-policy learner
+        bootstraps a truncated episode from its last observation, where the rollout never asks the base."""
+        normalized = self.frozen_base.normalize(observation)
+        return self._state(normalized), self.frozen_base.chunk(normalized)[:, 0]
+
+    @torch.no_grad()
+    def fresh_chunk_actions(self, history: dict[str, Tensor]) -> Tensor:
+        """The first action (B, A) of a fresh base chunk for each row of normalized base inputs: (B,
+        n_obs_steps, ...) per input key for a base that takes an observation history, (B, ...) otherwise.
+        That is what the base executes at the first step of a chunk it starts there, with its configured
+        sampler and starting noise; the queues are untouched. Used to relabel demonstrations with the
+        base's own action."""
+        # FrozenBase's chunk prediction for explicit histories: `chunk` would repeat the current frame.
+        return self.frozen_base._predict_chunk(dict(history), None)[:, 0]
+
+    def residual_mean(self, x: Tensor, a_base: Tensor) -> Tensor:
+        """The actor's mean residual (B, A), before `action_scale` (tanh-squashed under
+        `residual_squash="tanh"`); `executed_action(a_base, residual_mean(x, a_base))` is the deterministic
+        refined action."""
+        return self.residual.residual_mean(x, a_base)
 
     def unnormalize_action(self, a_norm: Tensor) -> Tensor:
         """Normalized action (B, A) -> raw env action with the base's own post-processor."""

@@ -80,6 +80,7 @@ class KORRResidual(nn.Module):
 
     get_action_and_value(x, a_base, residual=None, deterministic=False, noise=None) -> KORRActionValue
     get_value(x, a_base=None) -> (B,)           a_base is required with critic_input="state_base_action"
+    residual_mean(x, a_base) -> (B, A)          the actor's mean (tanh-squashed with residual_squash="tanh")
     execution_residual(x, a_base) -> (B, A)     the residual executed per step (no critic)
     executed_action(a_base, residual) -> (B, A) a_base + action_scale * residual
     imagine(x, a) / dynamics_loss(x, a, x_next, mask)
@@ -191,8 +192,16 @@ class KORRResidual(nn.Module):
         return features
 
     def residual_mean(self, x: Tensor, a_base: Tensor) -> Tensor:
-        """The actor's mean residual, zero on the dimensions outside `residual_action_dims`."""
-        return self.actor_mean(self.actor_input(x, a_base)) * self.action_mask
+        """The actor's mean residual, zero on the dimensions outside `residual_action_dims`; with
+        `residual_squash="tanh"` it is tanh of the MLP's output, in [-1, 1].
+
+        Every acting path (`get_action_and_value`, `execution_residual`, so the rollouts, the evaluation,
+        `select_action` and `predict_action_chunk`) starts from this mean, so a save acts the same whichever
+        algorithm trained it. tanh(0) = 0: the zero-initialized head still starts at the base's action."""
+        mean = self.actor_mean(self.actor_input(x, a_base))
+        if self.config.residual_squash == "tanh":
+            mean = torch.tanh(mean)
+        return mean * self.action_mask
 
     def _sample(self, mean: Tensor, noise: Tensor | None) -> Tensor:
         """mean + std * noise on the residual's dimensions; `noise` standard normal, a fresh draw if None."""

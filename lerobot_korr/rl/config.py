@@ -1,8 +1,10 @@
 """Configuration of `lerobot-korr-train`, parsed with draccus like `lerobot-train`'s `TrainPipelineConfig`.
 
-Every PPO hyper-parameter is a field of `PPOConfig`; the defaults are ResiP's published settings
-(Ankile et al. 2024), which the KORR paper keeps (its Table 7 lists the residual/critic network settings,
-which live on the policy's `KORRConfig`).
+`algorithm` picks the learner: "ppo" (the default) or "td3". Every PPO hyper-parameter is a field of
+`PPOConfig`; the defaults are ResiP's published settings (Ankile et al. 2024), which the KORR paper keeps
+(its Table 7 lists the residual/critic network settings, which live on the policy's `KORRConfig`). Every
+TD3 hyper-parameter is a field of `TD3Config`, with ResFiT's residual-TD3 defaults (Ankile et al. 2025)
+except where a 2-core measurement sized them (each such field says so).
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot_korr.rl.checkpoint import RUN_LOCK_NAME
 
 TRAIN_CONFIG_NAME = "train_config.json"
+# The learners `--algorithm` names; `lerobot_korr.rl.algorithms.ALGORITHMS` maps each to its class.
+ALGORITHM_CHOICES = ("ppo", "td3")
 
 # Fields a resumed run may change: where and how the run executes, and how far it goes. Every other field
 # (the env, the policy, PPO's hyper-parameters, seeds, evaluation) defines the experiment, so a run directory
@@ -141,6 +145,154 @@ class PPOConfig:
 
 
 @dataclass
+class TD3Config:
+    """The off-policy learner (`--algorithm=td3`): TD3 on the same `korr` residual, with demos in its replay.
+
+    The actor is the policy's residual with `policy.residual_squash=tanh`: it reads the policy's actor input
+    (z' = A g(x) + B a_base for koopman, [x, a_base] for none) and executes a_base + action_scale * tanh(mu).
+    The critics Q_k(x, a_base, a_exe), their targets, the target actor, the optimizers and the replay are
+    this learner's training state (in the checkpoint's training_state), not part of the policy's save.
+
+    Defaults are ResFiT's residual TD3 (`resfit/rl_finetuning/config/residual_td3.py` and `rlpd.py`)
+    unless a field says a 2-core measurement (`results/bench_td3_2core.txt`) sized it.
+    """
+
+    # Discount factor (ResFiT 0.99; with n-step 3 a reward reaches back ~100 steps at full weight).
+    gamma: float = 0.99
+    # n-step TD targets: the discounted sum of up to `n_step` rewards, then gamma^n * min Q_target at the
+    # state after them; the sum stops at an episode's end (terminated: no bootstrap; truncated or cut:
+    # bootstrap from its last observation). 1 is plain TD3.
+    n_step: int = 3
+    # Transitions per gradient update, online and demo rows together.
+    batch_size: int = 256
+    # Online transitions kept (the oldest are overwritten first), split evenly over the envs' columns.
+    replay_capacity: int = 200_000
+    # Demonstration datasets for the replay: LeRobot datasets as `lerobot-korr-collect` writes them, each
+    # a local dataset root or a Hub repo id. Each frame is relabelled with the base's own action there
+    # (see `lerobot_korr.rl.demos`).
+    demo_datasets: list[str] = field(default_factory=list)
+    # Use at most this many (first) episodes of each demo dataset; `None` takes all.
+    demo_episodes: int | None = None
+    # Share of every update batch drawn from the online replay, the rest from the demos (LeRobot's
+    # `OnlineOfflineMixer.online_ratio`; ResFiT's offline_fraction 0.5). Without demos every row is online.
+    online_ratio: float = 0.5
+    # Critic updates per env transition collected (the update-to-data ratio), interleaved with the steps:
+    # after each vector-env step, `utd_ratio * num_envs` updates (the fraction carried over). ResFiT: 4
+    # with its single env. Sized for 2 cores (`results/bench_td3_2core.txt`): an update of the default
+    # policy costs about 6x a transition's rollout, so 0.25 keeps the updates near the rollout's cost;
+    # with 16 envs that is 4 critic updates (and 1 actor update) per vector-env step, ResFiT's cadence.
+    utd_ratio: float = 0.25
+    # One actor update (and soft target update of the actor) every this many critic updates (ResFiT: 1
+    # actor update per 4 critic updates).
+    actor_update_interval: int = 4
+    # Env transitions collected (the base plus `warmup_noise`) before the first update (ResFiT 10,000).
+    learning_starts: int = 10_000
+    # Before `learning_starts`: the executed action is the base's plus uniform noise in
+    # [-warmup_noise, warmup_noise] on each acted dimension, in the base's normalized action space
+    # (ResFiT's random_action_noise_scale 0.2 around the base policy). 0 collects the base alone.
+    warmup_noise: float = 0.2
+    # Critic-only updates before the actor's first update (ResFiT's critic warm-up, 10,000 updates).
+    # Here they are interleaved with collection at the UTD ratio rather than run in one block.
+    critic_warmup_updates: int = 10_000
+    # Gaussian exploration noise added to the executed action (normalized action units) after
+    # `learning_starts`: its std goes linearly from `exploration_std_start` to `exploration_std_end` over
+    # the first `exploration_std_steps` env transitions, then stays (ResFiT: 0.05 to 0.05 over 300k).
+    # `policy.exploration_noise` says whether a draw is fresh per step or held over the base's chunk.
+    exploration_std_start: float = 0.05
+    exploration_std_end: float = 0.05
+    exploration_std_steps: int = 300_000
+    # Target policy smoothing: the target action gets noise of the current exploration std, clipped to
+    # +-`target_noise_clip` (ResFiT: on, clip 0.3).
+    target_policy_noise: bool = True
+    target_noise_clip: float = 0.3
+    # Soft (Polyak) update rate of the target critics and the target actor (ResFiT 0.005).
+    tau: float = 0.005
+    # The Q ensemble: `num_critics` heads; a TD target is the minimum over `target_min_critics` heads
+    # drawn at random per update (REDQ); the actor ascends the mean over all heads. ResFiT: 10 and 2.
+    # Sized for 2 cores: 10 heads cost 1.7-3.5x 2 (`results/bench_td3_2core.txt`), and an ensemble pays
+    # off at UTD ratios 2 cores cannot afford; 2 and 2 is TD3's clipped double Q.
+    num_critics: int = 2
+    target_min_critics: int = 2
+    # Each head: an MLP on [x, a_base, a_exe] with `critic_num_layers` hidden layers of this width, each
+    # followed by LayerNorm (with `critic_layer_norm`) and ReLU. ResFiT: 1024 wide, 2 layers, LayerNorm;
+    # 1024 x 10 heads costs 6x 256 x 10 an update on 2 cores (`results/bench_td3_2core.txt`).
+    critic_hidden_size: int = 256
+    critic_num_layers: int = 2
+    critic_layer_norm: bool = True
+    # AdamW learning rates of the actor (the residual MLP), the critics and the dynamics model, and their
+    # weight decay (ResFiT: actor 1e-6, critic 1e-4, torch's AdamW default decay 0.01). The dynamics has
+    # its own rate (PPO's actor rate): ResFiT has no dynamics model, and at the actor's 1e-6 it would not
+    # learn. Under `policy.detach_dynamics_from_rl=false` the actor's loss reaches it too.
+    lr_actor: float = 1e-6
+    lr_critic: float = 1e-4
+    lr_dynamics: float = 3e-4
+    weight_decay: float = 0.01
+    # Gradient-norm clipping of the critics, the actor and the dynamics, each on its own (ResFiT 1.0).
+    max_grad_norm: float = 1.0
+    # Weight of the Koopman (or MLP) dynamics loss on the replay minibatches, every update.
+    dynamics_coef: float = 1.0
+    # End an episode cut at its cap as terminal (no bootstrap). Off (ResFiT): the target bootstraps from
+    # the episode's last observation, with the base's action there taken as the first of a fresh chunk.
+    truncation_as_done: bool = False
+
+    def __post_init__(self) -> None:
+        problems: list[str] = []
+        if not 0.0 <= self.gamma <= 1.0:
+            problems.append(f"td3.gamma must be in [0, 1], got {self.gamma}")
+        if not 0.0 <= self.online_ratio <= 1.0:
+            problems.append(f"td3.online_ratio must be in [0, 1], got {self.online_ratio}")
+        if not 0.0 < self.tau <= 1.0:
+            problems.append(f"td3.tau must be in (0, 1], got {self.tau}")
+        for name in (
+            "n_step",
+            "batch_size",
+            "replay_capacity",
+            "actor_update_interval",
+            "num_critics",
+            "target_min_critics",
+            "critic_hidden_size",
+            "critic_num_layers",
+        ):
+            if getattr(self, name) < 1:
+                problems.append(f"td3.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("learning_starts", "critic_warmup_updates", "exploration_std_steps"):
+            if getattr(self, name) < 0:
+                problems.append(f"td3.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("lr_actor", "lr_critic", "lr_dynamics", "max_grad_norm", "utd_ratio"):
+            if not getattr(self, name) > 0:
+                problems.append(f"td3.{name} must be > 0, got {getattr(self, name)}")
+        for name in (
+            "weight_decay",
+            "dynamics_coef",
+            "warmup_noise",
+            "exploration_std_start",
+            "exploration_std_end",
+            "target_noise_clip",
+        ):
+            if getattr(self, name) < 0:
+                problems.append(f"td3.{name} must be >= 0, got {getattr(self, name)}")
+        if self.target_min_critics > self.num_critics:
+            problems.append(
+                f"td3.target_min_critics ({self.target_min_critics}) must be <= td3.num_critics "
+                f"({self.num_critics})"
+            )
+        if self.demo_episodes is not None and self.demo_episodes < 1:
+            problems.append(f"td3.demo_episodes must be >= 1 or null, got {self.demo_episodes}")
+        self.demo_datasets = [str(d) for d in self.demo_datasets]
+        if any(not d.strip() for d in self.demo_datasets):
+            problems.append(f"td3.demo_datasets must not hold empty names, got {self.demo_datasets!r}")
+        if problems:
+            raise ValueError("Invalid TD3 config: " + "; ".join(problems))
+
+    def exploration_std(self, env_steps: int) -> float:
+        """The exploration noise's std after `env_steps` env transitions (linear, then constant)."""
+        if self.exploration_std_steps == 0:
+            return self.exploration_std_end
+        progress = min(max(env_steps, 0) / self.exploration_std_steps, 1.0)
+        return self.exploration_std_start + progress * (self.exploration_std_end - self.exploration_std_start)
+
+
+@dataclass
 class RLEvalConfig:
     """Periodic evaluation with the deterministic residual (its mean) on a fixed set of seeds."""
 
@@ -178,13 +330,18 @@ class RLEvalConfig:
 
 @dataclass
 class KORRTrainConfig:
-    """`lerobot-korr-train`: refine a frozen base policy online with a PPO-trained `korr` residual."""
+    """`lerobot-korr-train`: refine a frozen base policy online with a `korr` residual, by PPO or TD3."""
 
     # The simulation to train in (`--env.type=furniture --env.task=one_leg --env.randomness=low`).
     env: envs.EnvConfig
     # The `korr` policy (`--policy.type=korr --policy.base_policy_path=<repo or dir> --policy.dynamics=...`).
     policy: PreTrainedConfig | None = None
+    # The learner: "ppo" (on-policy, ResiP's settings) or "td3" (off-policy, ResFiT's, with demos in its
+    # replay; needs `--policy.residual_squash=tanh`). Both train the same `korr` policy and share the
+    # loop's services (rollouts, evaluation, checkpoints, metrics); each keeps its own update and state.
+    algorithm: str = "ppo"
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    td3: TD3Config = field(default_factory=TD3Config)
     eval: RLEvalConfig = field(default_factory=RLEvalConfig)
     wandb: WandBConfig = field(default_factory=WandBConfig)
     # Run directory. An existing one is refused unless `resume=true`.
@@ -204,11 +361,13 @@ class KORRTrainConfig:
     # trainer process. With several trainer processes on a machine, give each its group of cores.
     num_workers: int = 2
     # Env steps per env per iteration; `None` uses the env's `episode_length` (one full episode, as ResiP).
+    # For td3 an iteration is this many vector-env steps with the updates interleaved at `td3.utd_ratio`;
+    # evaluation, checkpoints and metrics rows come at iteration ends for both learners.
     steps_per_iteration: int | None = None
     # Reset all envs (with fresh seeds) at the start of every iteration, as ResiP does. This also makes a
     # resumed run continue exactly like an uninterrupted one. With `false`, episodes run across iterations.
     reset_envs_each_iteration: bool = True
-    # PPO iterations (rollout + update) of the whole run.
+    # Iterations (PPO: rollout + update; TD3: steps with interleaved updates) of the whole run.
     num_iterations: int = 1000
     # Write a checkpoint every N iterations (and at the end, on Ctrl-C and on a non-finite loss).
     save_freq: int = 10
@@ -256,14 +415,22 @@ class KORRTrainConfig:
             self.steps_per_iteration = episode_length
         if self.steps_per_iteration < 1:
             raise ValueError(f"steps_per_iteration must be >= 1, got {self.steps_per_iteration}")
+        if self.algorithm not in ALGORITHM_CHOICES:
+            raise ValueError(f"algorithm must be one of {ALGORITHM_CHOICES}, got {self.algorithm!r}")
+        if self.algorithm == "td3":
+            self._validate_td3()
         batch = self.num_envs * self.steps_per_iteration
-        if batch % self.ppo.num_minibatches != 0:
+        if self.algorithm == "ppo" and batch % self.ppo.num_minibatches != 0:
             raise ValueError(
                 f"num_envs * steps_per_iteration = {batch} is not divisible by "
                 f"ppo.num_minibatches = {self.ppo.num_minibatches}"
             )
         critic_input = getattr(self.policy, "critic_input", "state")
-        if critic_input == "state_base_action" and not self.ppo.truncation_as_done:
+        if (
+            self.algorithm == "ppo"
+            and critic_input == "state_base_action"
+            and not self.ppo.truncation_as_done
+        ):
             raise ValueError(
                 "policy.critic_input='state_base_action' needs ppo.truncation_as_done=true: bootstrapping a "
                 "truncated episode needs V at its last observation, whose base action is never computed"
@@ -272,10 +439,26 @@ class KORRTrainConfig:
             raise ValueError("'repo_id' argument missing. Please specify it to push the model to the hub.")
         if not self.job_name:
             self.job_name = f"{self.env.type}_{getattr(self.env, 'task', None)}_korr_{self.policy.dynamics}"
+            if self.algorithm != "ppo":
+                self.job_name += f"_{self.algorithm}"
         if self.output_dir is None:
             now = dt.datetime.now()
             self.output_dir = Path("outputs/train") / f"{now:%Y-%m-%d}/{now:%H-%M-%S}_{self.job_name}"
         self.output_dir = Path(self.output_dir)
+
+    def _validate_td3(self) -> None:
+        squash = getattr(self.policy, "residual_squash", "none")
+        if squash != "tanh":
+            raise ValueError(
+                f"algorithm='td3' needs --policy.residual_squash=tanh (got {squash!r}): its deterministic "
+                "actor executes a_base + action_scale * tanh(mu), bounded around the base; an unbounded mean "
+                "ascending the critic's gradient has nothing to hold it near the base"
+            )
+        if self.td3.replay_capacity < self.num_envs:
+            raise ValueError(
+                f"td3.replay_capacity ({self.td3.replay_capacity}) must hold at least one transition per "
+                f"env (num_envs = {self.num_envs})"
+            )
 
     def check_output_dir(self) -> None:
         """Refuse to start a new run in a non-empty `output_dir` (only the process that writes it checks)."""

@@ -1,5 +1,7 @@
 """Stepping the vector env with the frozen base and the residual: training rollouts and deterministic
-evaluation. All policy calls are batched over the envs (one base inference per step for all of them)."""
+evaluation. All policy calls are batched over the envs (one base inference per step for all of them).
+With `overlap=True` the env groups step apart and the policy of one group runs while the physics of
+another does (`lerobot_korr/rl/overlap.py`; the vector env from `make_vector_env(..., overlap=True)`)."""
 
 from __future__ import annotations
 
@@ -49,11 +51,13 @@ def _select_rows(obs: Mapping[str, Any], rows: np.ndarray) -> dict[str, np.ndarr
     return {k: np.asarray(v)[rows] for k, v in obs.items() if isinstance(v, np.ndarray)}
 
 
-def check_finite_observation(batch: Mapping[str, Tensor], where: str) -> None:
+def check_finite_observation(batch: Mapping[str, Tensor], where: str, first_env: int = 0) -> None:
+    """Raise on NaN/inf; `first_env` is the env index of the batch's first row (a group of envs)."""
     for key, value in batch.items():
         if not torch.isfinite(value).all():
-            bad = (~torch.isfinite(value)).reshape(value.shape[0], -1).any(dim=1).nonzero().flatten().tolist()
-            raise NonFiniteError(f"non-finite values in observation '{key}' of envs {bad} ({where})")
+            bad = (~torch.isfinite(value)).reshape(value.shape[0], -1).any(dim=1).nonzero().flatten()
+            envs = (bad + first_env).tolist()
+            raise NonFiniteError(f"non-finite values in observation '{key}' of envs {envs} ({where})")
 
 
 @dataclass
@@ -134,10 +138,21 @@ class RolloutCollector:
         gae_lambda: float,
         reward_normalizer: RewardNormalizer,
         truncation_as_done: bool = False,
+        overlap: bool = False,
     ) -> None:
         """`truncation_as_done`: an episode cut at its cap ends there (no bootstrap), as ResiP's rollouts;
-        otherwise its last step adds gamma * V of the episode's last observation."""
+        otherwise its last step adds gamma * V of the episode's last observation. `overlap`: two env
+        groups step apart, one's physics running while the policy decides for the other (the vector env
+        must come from `make_vector_env(..., overlap=True)`); every buffer row is the sequential loop's."""
         self.vec_env, self.policy, self.num_envs = vec_env, policy, num_envs
+        self.overlap = overlap
+        self._groups: list[Any] | None = None
+        self._policy_groups: Any = None
+        if overlap:
+            from lerobot_korr.rl.overlap import PolicyGroups, env_groups
+
+            self._groups = env_groups(vec_env)
+            self._policy_groups = PolicyGroups(policy, len(self._groups))
         self.device, self.gamma, self.gae_lambda = device, gamma, gae_lambda
         self.reward_normalizer = reward_normalizer
         self.truncation_as_done = truncation_as_done
@@ -153,6 +168,8 @@ class RolloutCollector:
     def reset(self, seed: int | None) -> Mapping[str, Any]:
         self.obs, _ = self.vec_env.reset(seed=seed)
         self.policy.reset()
+        if self._policy_groups is not None:
+            self._policy_groups.reset()
         self._pending = None
         self.reward_normalizer.reset_returns()
         self._ep_return[:] = 0
@@ -170,6 +187,8 @@ class RolloutCollector:
         """Fill `buffer` with `buffer.num_steps` steps of every env and close it (x_next, GAE)."""
         if self.obs is None or self.needs_reset:
             raise RuntimeError("call reset() before collect()")
+        if self.overlap:
+            return self._collect_overlapped(buffer, should_stop, on_step)
         policy = self.policy
         stats = EpisodeStats()
         buffer.reset()
@@ -182,38 +201,8 @@ class RolloutCollector:
             x, a_base, out, a_exe, env_action = policy_step(policy, batch, deterministic=False, inputs=inputs)
             # The env workers ignore SIGINT, so a Ctrl-C never fails this step: it is seen by should_stop.
             next_obs, reward, terminated, truncated, info = self.vec_env.step(env_action)
-            terminated = np.asarray(terminated, dtype=bool)
-            truncated = np.asarray(truncated, dtype=bool)
-            done = terminated | truncated
-            raw_reward = np.asarray(reward, dtype=np.float64)
-            success = np.asarray(info.get("is_success", np.zeros(self.num_envs, dtype=bool)), dtype=bool)
-
-            done_t = torch.from_numpy(done)
-            reward_t = self.reward_normalizer(torch.from_numpy(raw_reward).float(), done_t).to(self.device)
-            # Unless truncation counts as done, the cap is not failure: bootstrap with the value of the
-            # episode's last observation (kept in `final_obs`, since the env has already reset that row).
-            # An env whose physics diverged terminates (a failure), so it never bootstraps.
-            bootstrap_rows = np.nonzero(truncated & ~terminated)[0]
-            if bootstrap_rows.size and not self.truncation_as_done:
-                final_obs = info["final_obs"]
-                final_batch = observation_to_batch(_select_rows(final_obs, bootstrap_rows), self.device)
-                check_finite_observation(final_batch, f"final observation at rollout step {t}")
-                with torch.no_grad():
-                    final_value = policy.get_value(policy.state_vector(final_batch))
-                reward_t[torch.from_numpy(bootstrap_rows).to(self.device)] += self.gamma * final_value
-
-            buffer.add(x, a_base, out.residual, a_exe, out.log_prob, out.value, reward_t, done_t)
-
-            self._ep_return += raw_reward
-            self._ep_length += 1
-            self._ep_success |= success
-            for env in np.nonzero(done)[0]:
-                stats.returns.append(float(self._ep_return[env]))
-                stats.lengths.append(int(self._ep_length[env]))
-                stats.successes.append(bool(self._ep_success[env]))
-            self._ep_return[done] = 0
-            self._ep_length[done] = 0
-            self._ep_success[done] = False
+            step = (out.residual, out.log_prob, out.value)
+            done = self._record(buffer, stats, t, x, a_base, a_exe, step, reward, terminated, truncated, info)
             if done.any():
                 policy.reset(env_ids=np.nonzero(done)[0].tolist())
             self.obs = next_obs
@@ -224,6 +213,154 @@ class RolloutCollector:
         check_finite_observation(batch, "end of rollout")
         with torch.no_grad():
             x_last, a_base_last = policy_inputs(policy, batch)
+            next_value = policy.get_value(x_last, a_base_last)
+        self._pending = (x_last, a_base_last)
+        buffer.finish(x_last, next_value, self.gamma, self.gae_lambda)
+        return stats
+
+    def _record(
+        self,
+        buffer: RolloutBuffer,
+        stats: EpisodeStats,
+        t: int,
+        x: Tensor,
+        a_base: Tensor,
+        a_exe: Tensor,
+        sample: tuple[Tensor, Tensor, Tensor],
+        reward: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        info: Mapping[str, Any],
+    ) -> np.ndarray:
+        """Step t's buffer row, reward normalization, truncation bootstrap and finished episodes (both
+        loops); returns which envs' episodes ended."""
+        policy = self.policy
+        residual, log_prob, value = sample
+        terminated = np.asarray(terminated, dtype=bool)
+        truncated = np.asarray(truncated, dtype=bool)
+        done = terminated | truncated
+        raw_reward = np.asarray(reward, dtype=np.float64)
+        success = np.asarray(info.get("is_success", np.zeros(self.num_envs, dtype=bool)), dtype=bool)
+
+        done_t = torch.from_numpy(done)
+        reward_t = self.reward_normalizer(torch.from_numpy(raw_reward).float(), done_t).to(self.device)
+        # Unless truncation counts as done, the cap is not failure: bootstrap with the value of the
+        # episode's last observation (kept in `final_obs`, since the env has already reset that row).
+        # An env whose physics diverged terminates (a failure), so it never bootstraps.
+        bootstrap_rows = np.nonzero(truncated & ~terminated)[0]
+        if bootstrap_rows.size and not self.truncation_as_done:
+            final_obs = info["final_obs"]
+            final_batch = observation_to_batch(_select_rows(final_obs, bootstrap_rows), self.device)
+            check_finite_observation(final_batch, f"final observation at rollout step {t}")
+            with torch.no_grad():
+                final_value = policy.get_value(policy.state_vector(final_batch))
+            reward_t[torch.from_numpy(bootstrap_rows).to(self.device)] += self.gamma * final_value
+
+        buffer.add(x, a_base, residual, a_exe, log_prob, value, reward_t, done_t)
+
+        self._ep_return += raw_reward
+        self._ep_length += 1
+        self._ep_success |= success
+        for env in np.nonzero(done)[0]:
+            stats.returns.append(float(self._ep_return[env]))
+            stats.lengths.append(int(self._ep_length[env]))
+            stats.successes.append(bool(self._ep_success[env]))
+        self._ep_return[done] = 0
+        self._ep_length[done] = 0
+        self._ep_success[done] = False
+        return done
+
+    def _collect_overlapped(
+        self,
+        buffer: RolloutBuffer,
+        should_stop: Callable[[], bool],
+        on_step: Callable[[int], None] | None,
+    ) -> EpisodeStats:
+        """`collect` with the env groups stepping apart (`overlap.run_groups`); the same rows as `collect`."""
+        from lerobot_korr.rl.overlap import merge_results, run_groups, split_rows
+
+        policy, groups, policy_groups = self.policy, self._groups, self._policy_groups
+        stats = EpisodeStats()
+        buffer.reset()
+        pending, self._pending = self._pending, None
+        pending_parts = (
+            [(pending[0][g.envs.start : g.envs.stop], pending[1][g.envs.start : g.envs.stop]) for g in groups]
+            if pending is not None
+            else [None] * len(groups)
+        )
+        decisions: dict[int, list[Any]] = {}
+        results: dict[int, list[Any]] = {}
+
+        def to_batch(g: int, t: int, obs: dict[str, np.ndarray]) -> dict[str, Tensor]:
+            batch = observation_to_batch(obs, self.device)
+            check_finite_observation(batch, f"rollout step {t}", first_env=groups[g].envs.start)
+            return batch
+
+        def decide(g: int, t: int, batch: dict[str, Tensor]) -> np.ndarray:
+            inputs = pending_parts[g] if t == 0 else None
+            x, a_base, out, a_exe, env_action = policy_step(policy, batch, deterministic=False, inputs=inputs)
+            decisions.setdefault(t, [None] * len(groups))[g] = (
+                x,
+                a_base,
+                a_exe,
+                out.residual,
+                out.log_prob,
+                out.value,
+            )
+            return env_action
+
+        def on_result(g: int, t: int, result: Any) -> None:
+            results.setdefault(t, [None] * len(groups))[g] = result
+            done = np.asarray(result[2], dtype=bool) | np.asarray(result[3], dtype=bool)
+            if done.any():
+                policy.reset(env_ids=np.nonzero(done)[0].tolist())
+
+        def on_full_step(t: int) -> bool:
+            parts = decisions.pop(t)
+            x, a_base, a_exe, residual, log_prob, value = (torch.cat(p) for p in zip(*parts, strict=True))
+            _, reward, terminated, truncated, info = merge_results(results.pop(t))
+            self._record(
+                buffer,
+                stats,
+                t,
+                x,
+                a_base,
+                a_exe,
+                (residual, log_prob, value),
+                reward,
+                terminated,
+                truncated,
+                info,
+            )
+            if on_step is not None:
+                on_step(self.num_envs)
+            return True
+
+        obs_parts, stopped_at = run_groups(
+            groups,
+            policy_groups,
+            split_rows(self.obs, groups),
+            buffer.num_steps,
+            to_batch,
+            decide,
+            on_result,
+            on_full_step,
+            before_step=lambda t: not should_stop(),
+            asks_base=lambda g, t: not (t == 0 and pending_parts[g] is not None),
+        )
+        self.obs = {k: np.concatenate([o[k] for o in obs_parts]) for k in obs_parts[0]}
+        if stopped_at is not None:
+            raise RolloutInterrupted(f"stop requested at rollout step {stopped_at}")
+
+        closing = []
+        for g, obs in enumerate(obs_parts):
+            batch = observation_to_batch(obs, self.device)
+            check_finite_observation(batch, "end of rollout", first_env=groups[g].envs.start)
+            with policy_groups.active(g), torch.no_grad():
+                closing.append(policy_inputs(policy, batch))
+        x_last = torch.cat([c[0] for c in closing])
+        a_base_last = torch.cat([c[1] for c in closing])
+        with torch.no_grad():
             next_value = policy.get_value(x_last, a_base_last)
         self._pending = (x_last, a_base_last)
         buffer.finish(x_last, next_value, self.gamma, self.gae_lambda)
@@ -242,6 +379,7 @@ def evaluate(
     on_episode: Callable[[bool], None] | None = None,
     on_step: Callable[[np.ndarray, Tensor, Tensor], None] | None = None,
     deterministic: bool = True,
+    overlap: bool = False,
 ) -> EpisodeStats:
     """Success rate of the deterministic residual (its mean) over episodes on seeds seed..seed+n-1;
     `deterministic=False` samples the residual as training rollouts do.
@@ -251,8 +389,16 @@ def evaluate(
     `seed + i`; `on_episode(success)` is called as each one ends (for a progress bar), and
     `on_step(episodes, x, a_exe)` at every step with the normalized state and executed action of all envs
     and each env's episode index (-1 once its counted episode has ended), to record trajectories.
+    `overlap`: two env groups step apart (`lerobot_korr/rl/overlap.py`; the vector env from
+    `make_vector_env(..., overlap=True)`), with the same per-env episodes and callbacks.
     """
     stats = EpisodeStats()
+    groups = policy_groups = None
+    if overlap:
+        from lerobot_korr.rl.overlap import PolicyGroups, env_groups
+
+        groups = env_groups(vec_env)
+        policy_groups = PolicyGroups(policy, len(groups))
     for round_index in range(math.ceil(n_episodes / num_envs)):
         wanted = min(num_envs, n_episodes - round_index * num_envs)
         obs, _ = vec_env.reset(seed=seed + round_index * num_envs)
@@ -262,7 +408,21 @@ def evaluate(
         ep_return = np.zeros(num_envs)
         ep_success = np.zeros(num_envs, dtype=bool)
         ep_length = np.full(num_envs, max_steps)
-        for step in range(max_steps):
+        if overlap:
+            _evaluate_round_overlapped(
+                policy,
+                groups,
+                policy_groups,
+                obs,
+                device,
+                max_steps,
+                deterministic,
+                round_index * num_envs,
+                (active, ep_return, ep_success, ep_length),
+                on_episode,
+                on_step,
+            )
+        for step in range(0 if overlap else max_steps):
             batch = observation_to_batch(obs, device)
             check_finite_observation(batch, f"evaluation step {step}")
             x, _, _, a_exe, env_action = policy_step(policy, batch, deterministic=deterministic)
@@ -290,3 +450,66 @@ def evaluate(
         stats.lengths.extend(int(n) for n in ep_length[:wanted])
         stats.successes.extend(bool(s) for s in ep_success[:wanted])
     return stats
+
+
+def _evaluate_round_overlapped(
+    policy: Any,
+    groups: list[Any],
+    policy_groups: Any,
+    obs: Mapping[str, Any],
+    device: torch.device | str,
+    max_steps: int,
+    deterministic: bool,
+    first_episode: int,
+    tallies: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    on_episode: Callable[[bool], None] | None,
+    on_step: Callable[[np.ndarray, Tensor, Tensor], None] | None,
+) -> None:
+    """One round of `evaluate` with the env groups stepping apart: `tallies` (active, return, success,
+    length per env) are updated as the sequential round updates them, step by step in env order."""
+    from lerobot_korr.rl.overlap import merge_results, run_groups, split_rows
+
+    active, ep_return, ep_success, ep_length = tallies
+    num_envs = active.shape[0]
+    policy_groups.reset()
+    decisions: dict[int, list[Any]] = {}
+    results: dict[int, list[Any]] = {}
+
+    def to_batch(g: int, step: int, group_obs: dict[str, np.ndarray]) -> dict[str, Tensor]:
+        batch = observation_to_batch(group_obs, device)
+        check_finite_observation(batch, f"evaluation step {step}", first_env=groups[g].envs.start)
+        return batch
+
+    def decide(g: int, step: int, batch: dict[str, Tensor]) -> np.ndarray:
+        x, _, _, a_exe, env_action = policy_step(policy, batch, deterministic=deterministic)
+        parts = decisions.setdefault(step, [None] * len(groups))
+        parts[g] = (x, a_exe)
+        if on_step is not None and all(p is not None for p in parts):
+            # Every group has decided this step, so the previous step's episodes are all accounted for.
+            episodes = np.where(active, first_episode + np.arange(num_envs), -1)
+            on_step(episodes, torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]))
+        return env_action
+
+    def on_result(g: int, step: int, result: Any) -> None:
+        results.setdefault(step, [None] * len(groups))[g] = result
+        done = np.asarray(result[2], dtype=bool) | np.asarray(result[3], dtype=bool)
+        if done.any():
+            policy.reset(env_ids=np.nonzero(done)[0].tolist())
+
+    def on_full_step(step: int) -> bool:
+        decisions.pop(step, None)
+        _, reward, terminated, truncated, info = merge_results(results.pop(step))
+        done = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
+        ep_return[active] += np.asarray(reward, dtype=np.float64)[active]
+        success = np.asarray(info.get("is_success", np.zeros(num_envs, dtype=bool)), dtype=bool)
+        ep_success[active] |= success[active]
+        for env in np.nonzero(done & active)[0]:
+            ep_length[env] = step + 1
+            if on_episode is not None:
+                on_episode(bool(ep_success[env]))
+        np.logical_and(active, ~done, out=active)  # in place: the caller's tally
+        return bool(active.any())
+
+    run_groups(
+        groups, policy_groups, split_rows(obs, groups), max_steps, to_batch, decide, on_result, on_full_step
+    )

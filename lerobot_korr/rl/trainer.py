@@ -1,5 +1,7 @@
-"""The training loop of Algorithm 1: rollouts with the frozen base and the residual, GAE, then the PPO and
-Koopman update of `update.py`; evaluation, checkpoints, metrics, resume, Ctrl-C, Hub push."""
+"""The training loop: setup, the iterations of the learner `cfg.algorithm` names (`algorithms/`: PPO's
+rollout + GAE + update, or TD3's steps with interleaved updates), evaluation and the best policy, atomic
+checkpoints, metrics, resume, Ctrl-C, the run lock, distribution and the Hub push. The learner is built
+once at start; everything here is shared by all of them."""
 
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from typing import IO, Any
 import torch
 from tqdm import tqdm
 
+from lerobot_korr.rl.algorithms import Algorithm, algorithm_class, episode_stats_row
 from lerobot_korr.rl.buffer import RolloutBuffer
 from lerobot_korr.rl.checkpoint import (
     BEST_DIR,
@@ -43,7 +46,7 @@ from lerobot_korr.rl.config import (
     resume_config_changes,
 )
 from lerobot_korr.rl.distributed import Distributed
-from lerobot_korr.rl.features import base_features, check_env_spaces, check_features, feature_shape
+from lerobot_korr.rl.features import check_env_spaces, check_features
 from lerobot_korr.rl.memory import resident_memory_mb
 from lerobot_korr.rl.metrics import CURVE_PNG, MetricsWriter, WandBRun, plot_training_curve
 from lerobot_korr.rl.normalize import RewardNormalizer
@@ -55,7 +58,7 @@ from lerobot_korr.rl.rollout import (
     evaluate,
 )
 from lerobot_korr.rl.stop import StopFlag
-from lerobot_korr.rl.update import make_optimizers, ppo_update, set_learning_rates
+from lerobot_korr.rl.update import Optimizers
 
 logger = logging.getLogger(__name__)
 
@@ -150,13 +153,7 @@ def _seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _stats_row(prefix: str, stats: EpisodeStats) -> dict[str, Any]:
-    return {
-        f"{prefix}/episodes": stats.count,
-        f"{prefix}/success_rate": stats.success_rate,
-        f"{prefix}/return": stats.mean_return,
-        f"{prefix}/episode_length": stats.mean_length,
-    }
+_stats_row = episode_stats_row
 
 
 class Trainer:
@@ -164,7 +161,11 @@ class Trainer:
 
     Started by torchrun or accelerate launch, every process runs this same loop on its share of the envs
     (`Distributed` says which); the update, the episode statistics and the stop decisions are global, and
-    only rank 0 touches the run directory, the logs, the Hub and W&B.
+    only rank 0 touches the run directory, the logs, the Hub and W&B. A learner that runs in one process
+    only (td3) refuses such a launch here, before anything is read or written.
+
+    `algorithm` (after `setup`) is the learner; `opt`, `collector`, `buffer`, `new_buffer()` and
+    `reward_normalizer` are PPO's, passed through for the experiments that drive them.
     """
 
     def __init__(
@@ -179,6 +180,8 @@ class Trainer:
         # Compared before `validate` fills in per-process defaults (the time-stamped output_dir).
         self.dist.check_same_config(cfg.to_dict())
         cfg.validate()
+        self.algorithm_class = algorithm_class(cfg.algorithm)
+        self.algorithm_class.check_launch(self.dist)
         cfg.output_dir = Path(self.dist.broadcast(str(cfg.output_dir), "output_dir"))
         # This rank's envs: columns env_offset ... env_offset + num_envs - 1 of the rollout.
         self.env_offset, self.num_envs = self.dist.env_slice(cfg.num_envs)
@@ -196,6 +199,34 @@ class Trainer:
         self.best_iteration: int | None = None
         self._envs: list[Any] = []
         self._run_lock: IO[str] | None = None
+        self.algorithm: Algorithm | None = None
+
+    # -- PPO's parts, for the experiments that drive them ----------------------------------------------
+
+    def _learner(self) -> Any:
+        if self.algorithm is None:
+            raise AttributeError("the learner is built in setup(); call it first")
+        return self.algorithm
+
+    @property
+    def opt(self) -> Optimizers:
+        return self._learner().opt
+
+    @property
+    def collector(self) -> RolloutCollector:
+        return self._learner().collector
+
+    @property
+    def buffer(self) -> RolloutBuffer | None:
+        return self._learner().buffer
+
+    @property
+    def reward_normalizer(self) -> RewardNormalizer:
+        return self._learner().reward_normalizer
+
+    def new_buffer(self) -> RolloutBuffer:
+        """An empty rollout buffer shaped for one PPO iteration of this rank's envs (after `setup`)."""
+        return self._learner().new_buffer()
 
     # -- setup --------------------------------------------------------------------------------------------
 
@@ -260,18 +291,12 @@ class Trainer:
 
         check_features(env_to_policy_features(cfg.env), self.policy)
 
-        self.opt = make_optimizers(self.policy, cfg)
-        dist.broadcast_parameters([*self.opt.actor_params, *self.opt.critic_params])
-        # The minibatch order: drawn alike on every rank, so their rows make up the same minibatches.
+        # The learner's own draws (PPO's minibatch order, TD3's replay samples): alike on every rank, so the
+        # ranks' rows make up the same minibatches. Checkpointed with the RNG states.
         self.generator = torch.Generator().manual_seed(cfg.seed)
         dist.seed_rank(cfg.seed)
-        self.reward_normalizer = RewardNormalizer(
-            self.num_envs,
-            cfg.ppo.gamma,
-            cfg.ppo.reward_clip,
-            enabled=cfg.ppo.normalize_reward,
-            sum_over_ranks=lambda m: dist.sum_small(m, "reward normalization"),
-        )
+        self.algorithm = self.algorithm_class(self)
+        self.algorithm.build()
         if resume is not None:
             self._restore(resume)
         # Written after the policy is built: it pins the base's resolved revision into the config.
@@ -287,28 +312,14 @@ class Trainer:
         with dist.together("building the envs"):
             self.vec_env = self.make_env(cfg.env, self.num_envs, cfg.num_workers)
         self._envs.append(self.vec_env)
-        self.buffer: RolloutBuffer | None = None
-        self.collector = RolloutCollector(
-            self.vec_env,
-            self.policy,
-            self.num_envs,
-            self.device,
-            cfg.ppo.gamma,
-            cfg.ppo.gae_lambda,
-            self.reward_normalizer,
-            truncation_as_done=cfg.ppo.truncation_as_done,
-        )
-        obs = self.collector.reset(seed=self.reset_seed(0))
+        obs = self.algorithm.start(self.vec_env)
         check_env_spaces(self.vec_env, obs, self.policy)
         self._eval_envs: dict[str, tuple[Any, int]] = {}
 
     def _restore(self, resume: ResumePoint) -> None:
         state, meta = resume.state, resume.meta
-        self.opt.actor.load_state_dict(state["actor_optimizer"])
-        self.opt.critic.load_state_dict(state["critic_optimizer"])
-        normalizer = dict(state["reward_normalizer"])
-        normalizer["returns"] = normalizer["returns"][self.env_offset : self.env_offset + self.num_envs]
-        self.reward_normalizer.load_state_dict(normalizer)
+        assert self.algorithm is not None
+        self.algorithm.load_training_state(state)
         self.iteration = int(meta["iteration"])
         self.env_steps = int(meta["env_steps"])
         self.best_success = -math.inf if meta["best_success"] is None else float(meta["best_success"])
@@ -350,10 +361,12 @@ class Trainer:
         n = self.num_eval_envs
         key = "disturbed" if disturbed else "clean"
         if key not in self._eval_envs:
-            if not disturbed and n == self.num_envs:
+            # Evaluations run to the full cap: an env that ends hopeless episodes early is not reused.
+            early_failure = bool(getattr(cfg.env, "early_failure", False))
+            if not disturbed and n == self.num_envs and not early_failure:
                 self._eval_envs[key] = (self.vec_env, n)
             else:
-                env_cfg = replace_env(cfg.env, disturbance=disturbed)
+                env_cfg = replace_env(cfg.env, disturbance=disturbed, early_failure=False)
                 with self.dist.together("building the evaluation envs"):
                     env = self.make_env(env_cfg, n, min(cfg.num_workers, n))
                 self._envs.append(env)
@@ -378,8 +391,8 @@ class Trainer:
                     self.policy, env, n, count, cfg.eval.seed + first, self.device, self._max_eval_steps()
                 )
             stats = EpisodeStats.merged(self.dist.gather(local, prefix))
-            if env is self.vec_env:
-                self.collector.needs_reset = True
+            if env is self.vec_env and self.algorithm is not None:
+                self.algorithm.evaluation_used_training_env()
             row.update(_stats_row(prefix, stats))
         row["eval/time_s"] = time.perf_counter() - t0
         key = "eval_disturbed/success_rate" if cfg.eval.select_best_by == "disturbed" else "eval/success_rate"
@@ -401,17 +414,16 @@ class Trainer:
     # -- checkpoints --------------------------------------------------------------------------------------
 
     def _snapshot(self) -> dict[str, Any]:
-        """This rank's part of the training state: its random streams and its envs' return trackers."""
-        return {"rng": rng_state(self.generator), "reward_normalizer": self.reward_normalizer.state_dict()}
+        """This rank's part of the training state: its random streams and the learner's per-rank part
+        (PPO: its envs' return trackers)."""
+        assert self.algorithm is not None
+        return {"rng": rng_state(self.generator), "algorithm": self.algorithm.rank_state()}
 
     def _training_state(self, snapshots: list[dict[str, Any]]) -> dict[str, Any]:
         """The training state from every rank's snapshot, laid out as one process's (plus `rank_rng`)."""
-        normalizer = dict(snapshots[0]["reward_normalizer"])
-        normalizer["returns"] = torch.cat([s["reward_normalizer"]["returns"] for s in snapshots])
+        assert self.algorithm is not None
         state = {
-            "actor_optimizer": self.opt.actor.state_dict(),
-            "critic_optimizer": self.opt.critic.state_dict(),
-            "reward_normalizer": normalizer,
+            **self.algorithm.training_state([s["algorithm"] for s in snapshots]),
             "rng": snapshots[0]["rng"],
         }
         if len(snapshots) > 1:
@@ -458,12 +470,12 @@ class Trainer:
             except BaseException:
                 self.close()  # a refused or failed setup: its envs and the run directory's lock
                 raise
-            self.buffer = self.new_buffer()
+            assert self.algorithm is not None
             progress = tqdm(
                 total=cfg.num_iterations * cfg.batch_size,
                 initial=self.env_steps,
                 unit="step",
-                desc="korr ppo",
+                desc=f"korr {cfg.algorithm}",
                 dynamic_ncols=True,
                 disable=not self.dist.is_main,
             )
@@ -475,12 +487,14 @@ class Trainer:
                 while self.iteration < cfg.num_iterations:
                     self.dist.context = f"iteration {self.iteration + 1}"
                     snapshot = self._snapshot()
+                    point = self.algorithm.begin_iteration()
                     try:
                         row = self._iteration(progress)
                     except RolloutInterrupted:
-                        # Nothing was updated yet in this iteration: save the state it started from.
+                        # Save the state the iteration started from (PPO had updated nothing yet; TD3's
+                        # interleaved updates are rolled back), so a resume repeats it whole.
                         set_rng_state(snapshot["rng"], self.generator)
-                        self.reward_normalizer.load_state_dict(snapshot["reward_normalizer"])
+                        self.algorithm.rollback(point)
                         self.save_checkpoint(snapshot)
                         interrupted = True
                         break
@@ -530,59 +544,15 @@ class Trainer:
             rows=list(self.metrics.rows) if self.metrics is not None else [],
         )
 
-    def new_buffer(self) -> RolloutBuffer:
-        """An empty rollout buffer shaped for one iteration of this rank's envs (after `setup`)."""
-        state_dim, action_dim = self._dims()
-        return RolloutBuffer(
-            self.cfg.steps_per_iteration,
-            self.num_envs,
-            state_dim,
-            action_dim,
-            device=self.device,
-            env_offset=self.env_offset,
-            total_envs=self.cfg.num_envs,
-        )
-
-    def _dims(self) -> tuple[int, int]:
-        # From the state mapping and the base's action feature, not from a base inference: that would draw
-        # diffusion noise from the RNG just restored on resume.
-        from lerobot_korr.rl.rollout import observation_to_batch
-
-        with torch.no_grad():
-            x = self.policy.state_vector(observation_to_batch(self.collector.obs, self.device))
-        action_dim = feature_shape(base_features(self.policy)[1]["action"])[-1]
-        return int(x.shape[-1]), int(action_dim)
-
-    def _stop_requested(self) -> bool:
-        # Polled every rollout step: a stop seen by any rank stops all of them at the same step.
+    def stop_requested(self) -> bool:
+        """Polled every rollout step: a stop seen by any rank stops all of them at the same step."""
         return self.dist.anyone(self.stop.requested, "rollout step")
 
     def _iteration(self, progress: tqdm) -> dict[str, Any]:
         cfg = self.cfg
-        assert self.buffer is not None
-        lr_actor, lr_critic = set_learning_rates(self.opt, cfg, self.iteration)
-
-        # Rollout: the frozen base proposes, the residual corrects, every env every step.
-        if cfg.reset_envs_each_iteration or self.collector.needs_reset:
-            self.collector.reset(seed=self.reset_seed(self.iteration))
-        t0 = time.perf_counter()
-        with self.dist.together("rollout"):
-            stats = self.collector.collect(
-                self.buffer,
-                should_stop=self._stop_requested,
-                on_step=lambda n: progress.update(n * self.dist.world_size),
-            )
-        stats = EpisodeStats.merged(self.dist.gather(stats, "episode statistics"))
-        rollout_s = time.perf_counter() - t0
-
-        # Update: PPO + dynamics loss on the same minibatches.
-        t1 = time.perf_counter()
-        train_actor = self.iteration >= cfg.ppo.critic_only_iterations
-        update = ppo_update(
-            self.policy, self.buffer, self.opt, cfg, self.generator, train_actor=train_actor, dist=self.dist
-        )
-        update_s = time.perf_counter() - t1
-
+        assert self.algorithm is not None
+        learned = self.algorithm.iteration(lambda n: progress.update(n * self.dist.world_size))
+        rollout_s, update_s = learned.pop("rollout_s"), learned.pop("update_s")
         self.iteration += 1
         self.env_steps += cfg.batch_size
         row: dict[str, Any] = {
@@ -592,10 +562,7 @@ class Trainer:
             "update_s": update_s,
             "rollout_sps": cfg.batch_size / rollout_s,
             "sps": cfg.batch_size / (rollout_s + update_s),
-            "lr/actor": lr_actor if train_actor else 0.0,
-            "lr/critic": lr_critic,
-            **_stats_row("train", stats),
-            **update,
+            **learned,
             **resident_memory_mb(),
         }
         is_last = self.iteration == cfg.num_iterations

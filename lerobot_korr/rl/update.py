@@ -1,6 +1,7 @@
-"""One iteration's learning step of Algorithm 1: the actor's and the critic's optimizers with their
-learning-rate schedule, and the PPO update with the Koopman (or MLP) dynamics loss on the same minibatches.
-Read `ppo_update` top to bottom; the loss terms themselves are the pure functions of `ppo.py`."""
+"""PPO's learning step (Algorithm 1): the actor's and the critic's optimizers with their learning-rate
+schedule, and the PPO update with the Koopman (or MLP) dynamics loss on the same minibatches. Read
+`ppo_update` top to bottom; the loss terms themselves are the pure functions of `ppo.py`, and
+`algorithms/ppo.py` runs it once per iteration. `dynamics_relative_error_of` serves both learners."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from lerobot_korr.rl.buffer import RolloutBuffer
 from lerobot_korr.rl.config import KORRTrainConfig
@@ -220,11 +221,26 @@ def dynamics_relative_error(policy: Any, buffer: RolloutBuffer, dist: Distribute
     variance of its targets (g(x') for Koopman, x' for the MLP): 1.0 is no better than predicting their
     mean. The raw loss is not comparable over training: a Koopman lift that shrinks lowers it without
     predicting any better."""
+    return dynamics_relative_error_of(
+        policy,
+        buffer.x.reshape(-1, buffer.state_dim),
+        buffer.a_exe.reshape(-1, buffer.action_dim),
+        buffer.x_next.reshape(-1, buffer.state_dim),
+        buffer.dynamics_mask.reshape(-1),
+        dist,
+    )
+
+
+@torch.no_grad()
+def dynamics_relative_error_of(
+    policy: Any, x: Tensor, a: Tensor, x_next: Tensor, mask: Tensor, dist: Distributed = SINGLE_PROCESS
+) -> float:
+    """`dynamics_relative_error` on flat transitions (N, ...) with their mask (N,), summed over the ranks'
+    shares: the off-policy learner measures it on an iteration's newest replay rows."""
     dynamics = policy.dynamics
-    mask = buffer.dynamics_mask.reshape(-1, 1)
-    x = buffer.x.reshape(-1, buffer.state_dim)
-    predicted = dynamics.imagine(x, buffer.a_exe.reshape(-1, buffer.action_dim))
-    target = dynamics.encode(buffer.x_next.reshape(-1, buffer.state_dim))
+    mask = mask.reshape(-1, 1).to(x.dtype)
+    predicted = dynamics.imagine(x, a)
+    target = dynamics.encode(x_next)
     squared_error = ((predicted - target).pow(2).mean(dim=-1, keepdim=True) * mask).sum()
     moments = torch.cat(
         [torch.stack([squared_error, mask.sum()]), (target * mask).sum(0), (target.pow(2) * mask).sum(0)]

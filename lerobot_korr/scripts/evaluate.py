@@ -60,6 +60,11 @@ class EvalConfig:
     # Where to write the JSON record; none prints only.
     output: Path | None = None
     torch_num_threads: int = 0
+    # Step two groups of envs apart, one's physics running while the policy decides for the other
+    # (docs/speed.md); needs num_workers >= 2 and num_envs >= 2, and runs best with --torch_num_threads=1
+    # on 2 cores. The episodes are the same with a deterministic base; with a random one (DDPM) the noise
+    # is drawn in another order, so off by default to keep records re-runnable as they were made.
+    overlap: bool = False
 
 
 def load_policy(path: str, device: str = "cpu", base_sampling: dict[str, Any] | None = None) -> Any:
@@ -93,7 +98,9 @@ def run_episodes(policy: Any, env_cfg: FurnitureEnvConfig, cfg: EvalConfig) -> d
     from lerobot_korr.rl.rollout import evaluate
 
     num_envs = min(cfg.num_envs, cfg.n_episodes)
-    vec_env = make_vector_env(env_cfg, num_envs=num_envs, num_workers=min(cfg.num_workers, num_envs))
+    vec_env = make_vector_env(
+        env_cfg, num_envs=num_envs, num_workers=min(cfg.num_workers, num_envs), overlap=cfg.overlap
+    )
     max_steps = int(vec_env.get_attr("episode_length")[0])
     bar = tqdm(total=cfg.n_episodes, desc=f"eval {env_cfg.task}/{env_cfg.randomness}", unit="ep")
     successes = 0
@@ -109,7 +116,15 @@ def run_episodes(policy: Any, env_cfg: FurnitureEnvConfig, cfg: EvalConfig) -> d
         obs, _ = vec_env.reset(seed=cfg.seed)
         check_env_spaces(vec_env, obs, policy)
         stats = evaluate(
-            policy, vec_env, num_envs, cfg.n_episodes, cfg.seed, cfg.policy.device, max_steps, on_episode
+            policy,
+            vec_env,
+            num_envs,
+            cfg.n_episodes,
+            cfg.seed,
+            cfg.policy.device,
+            max_steps,
+            on_episode,
+            overlap=cfg.overlap,
         )
     finally:
         bar.close()
@@ -153,6 +168,7 @@ def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
         "task": cfg.env.task,
         "randomness": cfg.env.randomness,
         "disturbance": cfg.env.disturbance,
+        "early_failure": cfg.env.early_failure,
         "success": n_success / cfg.n_episodes,
         "ci95": [low, high],
         "successes": n_success,
@@ -160,6 +176,7 @@ def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
         "seeds": [cfg.seed, cfg.seed + cfg.n_episodes - 1],
         "env_steps": int(sum(episodes["lengths"])),
         "wall_s": round(wall, 1),
+        "overlap": cfg.overlap,
         "command": shlex.join(["lerobot-korr-eval", *sys.argv[1:]]),
         "git_revision": revision,
         "machine": machine_description(),

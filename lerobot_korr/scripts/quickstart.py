@@ -67,6 +67,11 @@ class QuickstartConfig:
     # Overrides of the train config (None keeps the file's value).
     num_envs: int | None = None
     num_workers: int | None = None
+    # Step the two evaluations' envs in two groups apart, one's physics running while the policy decides
+    # for the other (docs/speed.md), where there are 2 env workers and 2 envs at least. Off until a quiet
+    # machine measures it faster: on a loaded 2-core machine it was not
+    # (results/bench_train_overlap_2core.txt).
+    overlap: bool = False
 
     def __post_init__(self) -> None:
         for name in ("env_steps", "train_evaluations", "eval_episodes", "eval_num_envs"):
@@ -130,7 +135,7 @@ def train_config(cfg: QuickstartConfig, base: Path) -> tuple[Any, Path, int]:
 
 
 class ProgressEnv:
-    """A vector env that advances a progress bar by the env steps it takes."""
+    """A vector env that advances a progress bar by the env steps it takes (its groups' too)."""
 
     def __init__(self, vec_env: Any, bar: tqdm) -> None:
         self.vec_env, self.bar = vec_env, bar
@@ -143,26 +148,53 @@ class ProgressEnv:
         self.bar.update(len(action))
         return out
 
+    def split_groups(self, n_groups: int = 2) -> list[Any]:
+        return [ProgressGroup(group, self.bar) for group in self.vec_env.split_groups(n_groups)]
+
+
+class ProgressGroup:
+    """An env group (`BatchedVectorEnv.split_groups`) that advances a progress bar by its env steps."""
+
+    def __init__(self, group: Any, bar: tqdm) -> None:
+        self.group, self.bar = group, bar
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.group, name)
+
+    def step_wait(self) -> Any:
+        out = self.group.step_wait()
+        self.bar.update(self.group.num_envs)
+        return out
+
 
 def evaluate_on_seeds(policy: Any, train_cfg: Any, cfg: QuickstartConfig, label: str) -> dict[str, Any]:
     """Success of the deterministic policy over `eval_episodes` episodes on the fixed seeds."""
     from lerobot_korr.envs import make_vector_env
-    from lerobot_korr.rl.config import env_episode_length
+    from lerobot_korr.rl.config import env_episode_length, replace_env
     from lerobot_korr.rl.rollout import evaluate
 
     num_envs = min(cfg.eval_num_envs, cfg.eval_episodes)
     max_steps = int(env_episode_length(train_cfg.env) or 10 * train_cfg.steps_per_iteration) + 1
     rounds = math.ceil(cfg.eval_episodes / num_envs)
-    vec_env = make_vector_env(
-        train_cfg.env, num_envs=num_envs, num_workers=min(train_cfg.num_workers, num_envs)
-    )
+    workers = min(train_cfg.num_workers, num_envs)
+    overlap = cfg.overlap and workers >= 2
+    # Both policies are measured to the full episode cap, whatever the training config's early_failure.
+    eval_env = replace_env(train_cfg.env, early_failure=False)
+    vec_env = make_vector_env(eval_env, num_envs=num_envs, num_workers=workers, overlap=overlap)
     # The same diffusion noise stream for both policies, so the seeds are all that differs between runs.
     torch.manual_seed(cfg.eval_seed)
     bar = tqdm(total=rounds * num_envs * max_steps, unit="step", desc=f"eval {label}", dynamic_ncols=True)
     try:
         device = getattr(policy.config, "device", None) or "cpu"
         stats = evaluate(
-            policy, ProgressEnv(vec_env, bar), num_envs, cfg.eval_episodes, cfg.eval_seed, device, max_steps
+            policy,
+            ProgressEnv(vec_env, bar),
+            num_envs,
+            cfg.eval_episodes,
+            cfg.eval_seed,
+            device,
+            max_steps,
+            overlap=overlap,
         )
     finally:
         bar.total = bar.n  # episodes that all end early finish the evaluation before the cap

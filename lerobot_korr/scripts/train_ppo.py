@@ -1,6 +1,7 @@
 #!/usr/bin/env python
-"""`lerobot-korr-train`: refine a pretrained LeRobot chunking policy online with a PPO-trained `korr`
-residual (Algorithm 1 of the KORR paper), in the style of `lerobot-train`.
+"""`lerobot-korr-train`: refine a pretrained LeRobot chunking policy online with a `korr` residual, by
+PPO (Algorithm 1 of the KORR paper, the default) or by the off-policy TD3 (`--algorithm=td3`, ResFiT's
+residual TD3 with demonstrations in its replay), in the style of `lerobot-train`.
 
 Examples::
 
@@ -13,8 +14,16 @@ Examples::
     lerobot-korr-train --config_path=configs/train/korr_one_leg_low.yaml \\
         --policy.base_policy_path=<repo or dir> --output_dir=outputs/run1 --resume=true
 
+The off-policy learner, on the same policy (its actor squashes: a_base + action_scale * tanh(mu)), with
+the demos the base was trained on relabelled with the base's own actions in its replay::
+
+    lerobot-korr-train --config_path=configs/train/korr_one_leg_low.yaml --algorithm=td3 \
+        --policy.base_policy_path=<repo or dir> --policy.residual_squash=tanh \
+        --td3.demo_datasets='[outputs/datasets/furniture_one_leg_low]' --torch_num_threads=1
+
 On several processes (one per GPU, or per group of CPU cores), on one machine or many, the same command
-under a torch.distributed launcher; `--num_envs` stays the total::
+under a torch.distributed launcher (PPO only: td3 refuses a launch of several processes); `--num_envs`
+stays the total::
 
     torchrun --nproc_per_node 2 $(which lerobot-korr-train) --config_path=... --num_envs=32
     accelerate launch --multi_gpu --num_processes 8 --num_machines 2 --machine_rank 0 \

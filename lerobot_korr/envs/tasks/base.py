@@ -23,6 +23,16 @@ class Task(abc.ABC):
     state_bodies: ClassVar[tuple[str, ...]]
     # Bodies that disturbances push.
     disturbed_bodies: ClassVar[tuple[str, ...]]
+    # What every success needs, for `failure_reason` (the env's `early_failure`): each group names bodies
+    # of which at least one must stay within the arm's reach (one_leg needs the tabletop and any one leg),
+    # and each upright body must not lie upside down (a tabletop's sockets open upwards; nothing in the
+    # task's repertoire turns it back over).
+    reach_groups: ClassVar[tuple[tuple[str, ...], ...]] = ()
+    upright_bodies: ClassVar[tuple[str, ...]] = ()
+    # How far outside the gripper's workspace (in x and y) a body's centre may lie and still be pushed or
+    # grasped: the fingers reach 4 cm past the gripper centre and a tabletop's edge lies 8-11 cm from its
+    # centre, so 15 cm only trips on a part flung well out of reach.
+    REACH_MARGIN: ClassVar[float] = 0.15
 
     @abc.abstractmethod
     def pieces(self) -> PieceXML: ...
@@ -32,6 +42,8 @@ class Task(abc.ABC):
         self.world = world
         self.state_body_ids = np.array([world.model.body(n).id for n in self.state_bodies])
         self.disturbed_body_ids = np.array([world.model.body(n).id for n in self.disturbed_bodies])
+        self.reach_group_ids = [np.array([world.model.body(n).id for n in g]) for g in self.reach_groups]
+        self.upright_body_ids = np.array([world.model.body(n).id for n in self.upright_bodies], dtype=int)
 
     @abc.abstractmethod
     def reset(self, rng: np.random.Generator, level: RandomnessLevel) -> None:
@@ -56,6 +68,23 @@ class Task(abc.ABC):
 
     @abc.abstractmethod
     def is_success(self) -> bool: ...
+
+    def failure_reason(self, reach_low: np.ndarray, reach_high: np.ndarray) -> str | None:
+        """Why the episode can no longer succeed, or None: a group of `reach_groups` with every body's
+        centre more than `REACH_MARGIN` outside the gripper's x-y workspace [`reach_low`, `reach_high`]
+        ("out_of_reach:<bodies>"), or an `upright_bodies` body upside down ("upside_down:<body>").
+        Conservative by construction: a part still on the table within reach never trips it, whatever
+        state it is in."""
+        xpos, xmat = self.world.data.xpos, self.world.data.xmat
+        low, high = reach_low[:2] - self.REACH_MARGIN, reach_high[:2] + self.REACH_MARGIN
+        for names, ids in zip(self.reach_groups, self.reach_group_ids, strict=True):
+            xy = xpos[ids, :2]
+            if not np.any(np.all((xy >= low) & (xy <= high), axis=1)):
+                return "out_of_reach:" + ",".join(names)
+        for name, body in zip(self.upright_bodies, self.upright_body_ids, strict=True):
+            if xmat[body, 8] < 0.0:  # the body's z axis, in world z: below the horizontal
+                return f"upside_down:{name}"
+        return None
 
     def reward(self, success: bool) -> float:
         """Sparse: 1.0 on the step the task completes (tasks of several assemblies reward each)."""

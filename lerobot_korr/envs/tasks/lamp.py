@@ -48,6 +48,8 @@ class LampTask(Task):
     episode_length = 1000
     state_bodies = (lamp.BASE_BODY, lamp.BULB_BODY, lamp.HOOD_BODY, "fixture")
     disturbed_bodies = (lamp.BASE_BODY, lamp.BULB_BODY, lamp.HOOD_BODY)
+    reach_groups = ((lamp.BASE_BODY,), (lamp.BULB_BODY,), (lamp.HOOD_BODY,))
+    upright_bodies = (lamp.BASE_BODY,)
 
     def pieces(self):
         return lamp.lamp_xml()

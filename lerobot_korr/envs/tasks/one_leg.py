@@ -35,6 +35,8 @@ class SquareTableTask(Task):
 
     state_bodies = ("tabletop", "leg0", "leg1", "leg2", "leg3", "fixture")
     disturbed_bodies = ("tabletop", "leg0", "leg1", "leg2", "leg3")
+    reach_groups = (("tabletop",), ("leg0", "leg1", "leg2", "leg3"))
+    upright_bodies = ("tabletop",)
 
     def pieces(self):
         return pieces.square_table_xml()

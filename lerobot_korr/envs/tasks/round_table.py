@@ -42,6 +42,8 @@ class RoundTableTask(Task):
     episode_length = 1000
     state_bodies = ("tabletop", "leg", "base", "fixture")
     disturbed_bodies = ("tabletop", "leg", "base")
+    reach_groups = (("tabletop",), ("leg",), ("base",))
+    upright_bodies = ("tabletop",)
     LEG, BASE = 0, 1  # mating-part indices in the threads (and assembly indices)
 
     def pieces(self):
