@@ -97,10 +97,37 @@ REFINE_FLAGS = [
 ]
 VARIANTS["resip_det"] = ["--policy.dynamics=none", *REFINE_FLAGS]
 VARIANTS["korr_stable_det"] = ["--policy.dynamics=koopman", "--policy.koopman_operator=stable", *REFINE_FLAGS]
+# Issue 30: the off-policy learner (docs/off_policy.md) on the same deterministic base, with ResFiT's
+# demonstrations in the replay (`DEMOS`, collected by the `train` stage before the first TD3 run). Its
+# exploration is PPO's measured size (0.1 * e^-3 = 0.005 of the normalized action, held over each chunk,
+# on the arm's dimensions): ResFiT's 0.05 is the size that took this base from 6/64 to 1/64
+# (results/exploration_noise_one_leg_low.md).
+DEMOS = "runs/resip_vs_korr/demos/one_leg_low300"
+DEMO_COMMAND = [
+    "lerobot-korr-collect",
+    "--task=one_leg",
+    "--randomness=low",
+    "--num_episodes=300",
+    "--seed=1000",
+    "--repo_id=local/one_leg_low300",
+    f"--root={DEMOS}",
+]
+TD3_FLAGS = [
+    *BASE_DET_FLAGS,
+    "--algorithm=td3",
+    "--policy.residual_squash=tanh",
+    "--policy.exploration_noise=chunk",
+    "--policy.residual_action_dims=[0,1,2,3,4,6,7]",
+    "--td3.exploration_std_start=0.005",
+    "--td3.exploration_std_end=0.005",
+    f"--td3.demo_datasets=[{DEMOS}]",
+]
+VARIANTS["resip_td3"] = ["--policy.dynamics=none", *TD3_FLAGS]
+VARIANTS["korr_stable_td3"] = ["--policy.dynamics=koopman", "--policy.koopman_operator=stable", *TD3_FLAGS]
 # The base each variant refines, as `lerobot-korr-eval` runs it: the committed DP base as it samples
 # (DDPM 16, fresh noise), or the same weights with the deterministic sampler of the issue-29 variants.
 BASES = {"base": [], "base_det": BASE_DET_FLAGS}
-BASE_OF = {"resip_det": "base_det", "korr_stable_det": "base_det"}
+BASE_OF = {v: "base_det" for v in ("resip_det", "korr_stable_det", "resip_td3", "korr_stable_td3")}
 
 
 def base_of(variant: str) -> str:
@@ -116,6 +143,8 @@ LABELS = {
     "korr_stable": "KORR (stable A)",
     "resip_det": "ResiP, issue 29 settings",
     "korr_stable_det": "KORR (stable A), issue 29 settings",
+    "resip_td3": "ResiP-style residual, TD3 with demos",
+    "korr_stable_td3": "KORR (stable A), TD3 with demos",
 }
 # (randomness, disturbance): Table 1 is low w/o and w/; Table 2 is the low-trained policies at med.
 SETTINGS = [("low", False), ("low", True), ("med", False), ("med", True)]
@@ -194,11 +223,22 @@ def _run(command: list[str]) -> None:
         sys.exit(done.returncode)
 
 
+def collect_demos(exp: Experiment, variant: str) -> None:
+    """The demonstrations a TD3 variant's replay reads, collected once (the same 300 expert episodes for
+    every run: `lerobot-korr-collect` is deterministic in its seeds)."""
+    if not any(flag.startswith("--td3.demo_datasets=") for flag in VARIANTS[variant]):
+        return
+    if (REPO / DEMOS / "meta" / "info.json").exists():
+        return
+    _run([str(BIN / DEMO_COMMAND[0]), *DEMO_COMMAND[1:]])
+
+
 def train(exp: Experiment, variants: list[str]) -> None:
     for variant in variants:
         if trained_iterations(exp, variant) >= iterations_for(exp):
             print(f"{variant}: done ({trained_iterations(exp, variant)} iterations)")
             continue
+        collect_demos(exp, variant)
         resume = (run_dir(exp, variant) / "checkpoints" / "last").exists()
         _run(train_command(exp, variant, resume))
 

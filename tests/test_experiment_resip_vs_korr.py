@@ -289,3 +289,34 @@ def test_deterministic_variants_are_measured_against_their_own_base(tmp_path, mo
     names = ["base", "base_det", "resip_det", "resip_det_final"]
     pairs = {(c["policy"], c["against"]) for c in exp_mod.paired_comparisons(names, records)}
     assert pairs == {("base_det", "base"), ("resip_det_final", "base"), ("resip_det_final", "base_det")}
+
+
+def test_every_variant_is_a_valid_training_config_and_td3_collects_its_demos_first(tmp_path, monkeypatch):
+    """Each variant's flags parse into the trainer's config on the experiment's config file (a misspelt or
+    refused field fails here, not hours into a session), and a TD3 variant's run is preceded by the
+    collection of the demonstrations its replay reads."""
+    import draccus
+
+    from lerobot_korr.rl.config import KORRTrainConfig
+
+    exp_mod = load_experiment("resip_vs_korr")
+    exp = exp_mod.Experiment()
+    for variant in exp_mod.VARIANTS:
+        args = [a for a in exp_mod.train_command(exp, variant, resume=False)[1:] if "--config_path=" not in a]
+        cfg = draccus.parse(config_class=KORRTrainConfig, config_path=str(exp_mod.CONFIG), args=args)
+        assert cfg.algorithm == ("td3" if variant.endswith("_td3") else "ppo"), variant
+        if cfg.algorithm == "td3":
+            assert cfg.policy.residual_squash == "tanh" and cfg.td3.demo_datasets == [exp_mod.DEMOS]
+
+    commands: list[list[str]] = []
+    monkeypatch.setattr(exp_mod, "_run", commands.append)
+    monkeypatch.setattr(exp_mod, "DEMOS", "runs/resip_vs_korr/demos/absent_in_this_test")
+    exp = exp_mod.Experiment(runs=tmp_path / "runs")  # no run has started there
+    exp_mod.train(exp, ["resip_td3"])
+    assert (
+        Path(commands[0][0]).name == "lerobot-korr-collect"
+        and Path(commands[1][0]).name == "lerobot-korr-train"
+    )
+    commands.clear()
+    exp_mod.train(exp, ["resip"])  # a PPO variant reads no demos
+    assert [Path(c[0]).name for c in commands] == ["lerobot-korr-train"]
