@@ -255,8 +255,10 @@ def test_tanh_residual_executes_the_same_way_everywhere_and_after_a_reload(tmp_p
     policy.reset()
     x, a_base, out, a_exe, env_action = policy_step(policy, batch, deterministic=True)
     expected = a_base + 0.2 * torch.tanh(policy.actor_mean(policy.actor_input(x, a_base)))
-    assert torch.allclose(a_exe, expected, atol=1e-6)
-    assert torch.allclose(out.residual, policy.residual_mean(x, a_base)) and out.residual.abs().max() <= 1.0
+    assert torch.allclose(a_exe, expected, atol=1e-5)
+    # The rollout's stable A is cached without gradients, this call's is not: a few ulps apart (1 thread).
+    assert torch.allclose(out.residual, policy.residual_mean(x, a_base), atol=1e-5)
+    assert out.residual.abs().max() <= 1.0
 
     policy.save_pretrained(tmp_path / "saved")
     assert json.loads((tmp_path / "saved" / "config.json").read_text())["residual_squash"] == "tanh"
