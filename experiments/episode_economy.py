@@ -30,7 +30,13 @@ def on_command(reference: dict[str, Any], output: Path) -> list[str]:
     argv = shlex.split(reference["command"])
     kept = [a for a in argv[1:] if not a.startswith(("--output=", "--env.early_failure="))]
     return [sys.executable, "-m", "lerobot_korr.scripts.evaluate", *kept, "--env.early_failure=true",
-            f"--output={output}"]  # fmt: skip
+            f"--output={_shown(output)}"]  # fmt: skip
+
+
+def _shown(path: Path) -> str:
+    """Relative to the repository when inside it, so the recorded command runs from any clone."""
+    path = Path(path).resolve()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
 
 
 def summary(record: dict[str, Any]) -> dict[str, Any]:
