@@ -20,6 +20,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from resip_vs_korr import shown  # noqa: E402 - a path as the experiments record it
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "results" / "episode_economy"
 REFERENCE = REPO / "results" / "resip_vs_korr" / "eval" / "chunks" / "base_det_low_wo_500000.json"
@@ -30,13 +33,7 @@ def on_command(reference: dict[str, Any], output: Path) -> list[str]:
     argv = shlex.split(reference["command"])
     kept = [a for a in argv[1:] if not a.startswith(("--output=", "--env.early_failure="))]
     return [sys.executable, "-m", "lerobot_korr.scripts.evaluate", *kept, "--env.early_failure=true",
-            f"--output={_shown(output)}"]  # fmt: skip
-
-
-def _shown(path: Path) -> str:
-    """Relative to the repository when inside it, so the recorded command runs from any clone."""
-    path = Path(path).resolve()
-    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+            f"--output={shown(output)}"]  # fmt: skip
 
 
 def summary(record: dict[str, Any]) -> dict[str, Any]:

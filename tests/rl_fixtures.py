@@ -9,6 +9,7 @@ of 1 on success (which terminates) and truncation at `episode_length`.
 
 from __future__ import annotations
 
+import signal
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -130,6 +131,33 @@ class PointVecEnv:
 
 def make_point_env(env_cfg: PointEnvConfig, num_envs: int, num_workers: int) -> PointVecEnv:
     return PointVecEnv(env_cfg, num_envs)
+
+
+class CtrlCAt:
+    """An env factory whose training env delivers a real SIGINT to this process at its n-th step."""
+
+    def __init__(self, at_step: int) -> None:
+        self.at_step, self.calls = at_step, 0
+
+    def __call__(self, env_cfg: PointEnvConfig, num_envs: int, num_workers: int) -> PointVecEnv:
+        env = PointVecEnv(env_cfg, num_envs)
+        original = env.step
+
+        def step(actions):
+            self.calls += 1
+            if self.calls == self.at_step:
+                signal.raise_signal(signal.SIGINT)
+            return original(actions)
+
+        env.step = step
+        return env
+
+
+def checkpoint_weights(ckpt: Path) -> dict[str, Any]:
+    """The policy tensors of a trainer checkpoint (`checkpoints/<n>` or `last`)."""
+    from safetensors.torch import load_file
+
+    return load_file(ckpt / "pretrained_model" / "model.safetensors")
 
 
 def make_tiny_base(directory: Path, seed: int = 0, **kwargs: Any) -> Path:

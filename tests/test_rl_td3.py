@@ -7,14 +7,21 @@ from __future__ import annotations
 
 import json
 import math
-import signal
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from rl_fixtures import PointEnvConfig, PointVecEnv, make_point_env, make_tiny_base, metric_rows, train_config
-from safetensors.torch import load_file
+from rl_fixtures import (
+    CtrlCAt,
+    PointEnvConfig,
+    PointVecEnv,
+    checkpoint_weights,
+    make_point_env,
+    make_tiny_base,
+    metric_rows,
+    train_config,
+)
 
 from lerobot_korr.rl.checkpoint import last_checkpoint, load_training_state, save_training_state
 from lerobot_korr.rl.config import TD3Config
@@ -93,30 +100,6 @@ def write_point_demos(root: Path, episodes: int = 3, failed: int = 1, seed: int 
         dataset.save_episode()
     dataset.finalize()
     return root
-
-
-def _weights(ckpt: Path) -> dict[str, torch.Tensor]:
-    return load_file(ckpt / "pretrained_model" / "model.safetensors")
-
-
-class _CtrlCAt:
-    """An env factory whose training env delivers a real SIGINT to this process at its n-th step."""
-
-    def __init__(self, at_step: int) -> None:
-        self.at_step, self.calls = at_step, 0
-
-    def __call__(self, env_cfg, num_envs, num_workers):
-        env = PointVecEnv(env_cfg, num_envs)
-        original = env.step
-
-        def step(actions):
-            self.calls += 1
-            if self.calls == self.at_step:
-                signal.raise_signal(signal.SIGINT)
-            return original(actions)
-
-        env.step = step
-        return env
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -411,8 +394,10 @@ def test_td3_save_is_a_plain_korr_policy_that_acts_deterministically(td3_run, tm
 
     ppo_cfg = train_config(tmp_path, base_dir, num_iterations=1, eval={"at_start": False, "freq": 0})
     train(ppo_cfg, make_env=make_point_env)
-    td3_weights = _weights(last_checkpoint(td3_run))
-    assert set(td3_weights) == set(_weights(last_checkpoint(tmp_path / "run"))), "no critic ensemble"
+    td3_weights = checkpoint_weights(last_checkpoint(td3_run))
+    assert set(td3_weights) == set(checkpoint_weights(last_checkpoint(tmp_path / "run"))), (
+        "no critic ensemble"
+    )
     policy = KORRPolicy.from_pretrained(last_checkpoint(td3_run) / "pretrained_model")
     assert policy.config.residual_squash == "tanh"
     obs, _ = PointVecEnv(PointEnvConfig(), 2).reset(seed=0)
@@ -437,7 +422,7 @@ def test_td3_ctrl_c_and_resume_match_an_uninterrupted_run(tmp_path, base_dir, de
     # Ctrl-C at the 5th step of iteration 3, after updates of that iteration ran: the evaluations at the
     # start and after iteration 2 step the same env 20 times each, the iterations 8 times.
     killed = td3_config(tmp_path / "killed", base_dir, td3=td3, num_iterations=4, save_freq=10)
-    result = train(killed, make_env=_CtrlCAt(at_step=20 + 8 + 8 + 20 + 5))
+    result = train(killed, make_env=CtrlCAt(at_step=20 + 8 + 8 + 20 + 5))
     run = tmp_path / "killed" / "run"
     assert result.interrupted and result.iterations == 2 and last_checkpoint(run).name == "000002"
     # The checkpoint is the state at the end of iteration 2: 16 rows, 2 updates after steps 2..16.
@@ -448,8 +433,8 @@ def test_td3_ctrl_c_and_resume_match_an_uninterrupted_run(tmp_path, base_dir, de
     assert train(resumed, make_env=make_point_env).iterations == 4
     assert metric_rows(run) == metric_rows(tmp_path / "full" / "run")
     w_full, w_resumed = (
-        _weights(tmp_path / "full" / "run" / "checkpoints" / "last"),
-        _weights(run / "checkpoints" / "last"),
+        checkpoint_weights(tmp_path / "full" / "run" / "checkpoints" / "last"),
+        checkpoint_weights(run / "checkpoints" / "last"),
     )
     assert all(torch.equal(w_full[k], w_resumed[k]) for k in w_full)
     s_full, _ = load_training_state(tmp_path / "full" / "run" / "checkpoints" / "last" / "training_state")

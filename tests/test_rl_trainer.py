@@ -11,8 +11,15 @@ from pathlib import Path
 
 import pytest
 import torch
-from rl_fixtures import PointVecEnv, make_point_env, make_tiny_base, metric_rows, train_config
-from safetensors.torch import load_file
+from rl_fixtures import (
+    CtrlCAt,
+    PointVecEnv,
+    checkpoint_weights,
+    make_point_env,
+    make_tiny_base,
+    metric_rows,
+    train_config,
+)
 
 from lerobot_korr.rl import trainer as trainer_mod
 from lerobot_korr.rl.checkpoint import CheckpointError, last_checkpoint, load_training_state, lock_run_dir
@@ -24,10 +31,6 @@ from lerobot_korr.rl.trainer import train
 @pytest.fixture(scope="module")
 def base_dir(tmp_path_factory) -> Path:
     return make_tiny_base(tmp_path_factory.mktemp("base") / "diffusion")
-
-
-def _weights(ckpt: Path) -> dict[str, torch.Tensor]:
-    return load_file(ckpt / "pretrained_model" / "model.safetensors")
 
 
 def test_run_writes_checkpoints_metrics_curve_and_best(tmp_path, base_dir):
@@ -76,33 +79,13 @@ def test_same_seed_same_iterations(tmp_path, base_dir):
     train(train_config(tmp_path / "b", base_dir, num_iterations=2), make_env=make_point_env)
     assert metric_rows(tmp_path / "a" / "run") == metric_rows(tmp_path / "b" / "run")
     wa, wb = (
-        _weights(tmp_path / "a" / "run" / "checkpoints" / "last"),
-        _weights(tmp_path / "b" / "run" / "checkpoints" / "last"),
+        checkpoint_weights(tmp_path / "a" / "run" / "checkpoints" / "last"),
+        checkpoint_weights(tmp_path / "b" / "run" / "checkpoints" / "last"),
     )
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     other = train_config(tmp_path / "c", base_dir, num_iterations=2, seed=8)
     train(other, make_env=make_point_env)
     assert metric_rows(tmp_path / "c" / "run") != metric_rows(tmp_path / "a" / "run")
-
-
-class _CtrlCAt:
-    """An env factory whose training env delivers a real SIGINT to this process at its n-th step."""
-
-    def __init__(self, at_step: int) -> None:
-        self.at_step, self.calls = at_step, 0
-
-    def __call__(self, env_cfg, num_envs, num_workers):
-        env = PointVecEnv(env_cfg, num_envs)
-        original = env.step
-
-        def step(actions):
-            self.calls += 1
-            if self.calls == self.at_step:
-                signal.raise_signal(signal.SIGINT)
-            return original(actions)
-
-        env.step = step
-        return env
 
 
 def test_ctrl_c_saves_and_resumed_run_matches_uninterrupted(tmp_path, base_dir):
@@ -112,7 +95,7 @@ def test_ctrl_c_saves_and_resumed_run_matches_uninterrupted(tmp_path, base_dir):
     # Ctrl-C in the middle of iteration 3's rollout (the start eval takes 20 steps, iterations 8 each).
     killed = train_config(tmp_path / "killed", base_dir, num_iterations=4, save_freq=10)
     handler_before = signal.getsignal(signal.SIGINT)
-    result = train(killed, make_env=_CtrlCAt(at_step=20 + 2 * 8 + 3))
+    result = train(killed, make_env=CtrlCAt(at_step=20 + 2 * 8 + 3))
     run = tmp_path / "killed" / "run"
     assert result.interrupted and result.iterations == 2
     assert last_checkpoint(run).name == "000002"
@@ -122,8 +105,8 @@ def test_ctrl_c_saves_and_resumed_run_matches_uninterrupted(tmp_path, base_dir):
     result = train(resumed, make_env=make_point_env)
     assert result.iterations == 4 and not result.interrupted
     assert metric_rows(run) == metric_rows(tmp_path / "full" / "run")
-    w_full = _weights(tmp_path / "full" / "run" / "checkpoints" / "last")
-    w_resumed = _weights(run / "checkpoints" / "last")
+    w_full = checkpoint_weights(tmp_path / "full" / "run" / "checkpoints" / "last")
+    w_resumed = checkpoint_weights(run / "checkpoints" / "last")
     assert w_full.keys() == w_resumed.keys() and all(torch.equal(w_full[k], w_resumed[k]) for k in w_full)
 
 
@@ -237,7 +220,7 @@ def test_nan_loss_stops_with_the_iteration_and_a_checkpoint(tmp_path, base_dir):
         train(cfg, make_policy=make_policy, make_env=make_point_env)
     saved = tmp_path / "run" / "checkpoints" / "000000-nonfinite"
     assert str(saved) in str(info.value)
-    weights = _weights(saved)
+    weights = checkpoint_weights(saved)
     assert all(torch.isfinite(v).all() for v in weights.values()), "no NaN step was taken"
 
 
@@ -283,7 +266,7 @@ def test_detach_switch_stops_rl_gradients_reaching_the_dynamics(tmp_path, base_d
             eval={"at_start": False},
         )
         train(cfg, make_env=make_point_env)
-        return _weights(tmp_path / name / "run" / "checkpoints" / "last")
+        return checkpoint_weights(tmp_path / name / "run" / "checkpoints" / "last")
 
     initial = train_config(tmp_path / "init", base_dir, policy={"actor_last_layer_std": 0.1})
     initial.validate()

@@ -94,6 +94,34 @@ class EpisodeStats:
         return float(np.mean(self.lengths)) if self.lengths else float("nan")
 
 
+class EpisodeCounters:
+    """Each env's running return, length and success in its current episode, for a collector that steps
+    a vector env across calls (PPO's rollouts, TD3's transitions)."""
+
+    def __init__(self, num_envs: int) -> None:
+        self.returns = np.zeros(num_envs, dtype=np.float64)
+        self.lengths = np.zeros(num_envs, dtype=np.int64)
+        self.successes = np.zeros(num_envs, dtype=bool)
+
+    def reset(self) -> None:
+        self.returns[:] = 0
+        self.lengths[:] = 0
+        self.successes[:] = False
+
+    def step(self, reward: np.ndarray, success: np.ndarray, done: np.ndarray, stats: EpisodeStats) -> None:
+        """Count one vector step; the episodes that ended there (`done`) go to `stats` and start over."""
+        self.returns += reward
+        self.lengths += 1
+        self.successes |= success
+        for env in np.flatnonzero(done):
+            stats.returns.append(float(self.returns[env]))
+            stats.lengths.append(int(self.lengths[env]))
+            stats.successes.append(bool(self.successes[env]))
+        self.returns[done] = 0
+        self.lengths[done] = 0
+        self.successes[done] = False
+
+
 @torch.no_grad()
 def policy_inputs(policy: Any, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
     """The state x and the base action of a raw observation batch (this advances the base's chunk queues)."""
@@ -161,9 +189,7 @@ class RolloutCollector:
         # step's decision uses them instead of advancing the base's queues a second time on one observation.
         self._pending: tuple[Tensor, Tensor] | None = None
         self.needs_reset = True
-        self._ep_return = np.zeros(num_envs, dtype=np.float64)
-        self._ep_length = np.zeros(num_envs, dtype=np.int64)
-        self._ep_success = np.zeros(num_envs, dtype=bool)
+        self._episodes = EpisodeCounters(num_envs)
 
     def reset(self, seed: int | None) -> Mapping[str, Any]:
         self.obs, _ = self.vec_env.reset(seed=seed)
@@ -172,9 +198,7 @@ class RolloutCollector:
             self._policy_groups.reset()
         self._pending = None
         self.reward_normalizer.reset_returns()
-        self._ep_return[:] = 0
-        self._ep_length[:] = 0
-        self._ep_success[:] = False
+        self._episodes.reset()
         self.needs_reset = False
         return self.obs
 
@@ -258,16 +282,7 @@ class RolloutCollector:
 
         buffer.add(x, a_base, residual, a_exe, log_prob, value, reward_t, done_t)
 
-        self._ep_return += raw_reward
-        self._ep_length += 1
-        self._ep_success |= success
-        for env in np.nonzero(done)[0]:
-            stats.returns.append(float(self._ep_return[env]))
-            stats.lengths.append(int(self._ep_length[env]))
-            stats.successes.append(bool(self._ep_success[env]))
-        self._ep_return[done] = 0
-        self._ep_length[done] = 0
-        self._ep_success[done] = False
+        self._episodes.step(raw_reward, success, done, stats)
         return done
 
     def _collect_overlapped(

@@ -46,6 +46,7 @@ from lerobot_korr.rl.demos import load_demo_replay
 from lerobot_korr.rl.distributed import Distributed
 from lerobot_korr.rl.replay import TransitionReplay
 from lerobot_korr.rl.rollout import (
+    EpisodeCounters,
     EpisodeStats,
     NonFiniteError,
     RolloutInterrupted,
@@ -84,9 +85,7 @@ class OffPolicyCollector:
         self._pending: tuple[Tensor, Tensor] | None = None
         # The last step's transition, waiting for its successor.
         self._open: dict[str, Tensor] | None = None
-        self._ep_return = np.zeros(num_envs, dtype=np.float64)
-        self._ep_length = np.zeros(num_envs, dtype=np.int64)
-        self._ep_success = np.zeros(num_envs, dtype=bool)
+        self._episodes = EpisodeCounters(num_envs)
 
     def reset(self, seed: int | None) -> Mapping[str, Any]:
         if self._open is not None:
@@ -96,9 +95,7 @@ class OffPolicyCollector:
         self.obs, _ = self.vec_env.reset(seed=seed)
         self.policy.reset()
         self._pending = None
-        self._ep_return[:] = 0
-        self._ep_length[:] = 0
-        self._ep_success[:] = False
+        self._episodes.reset()
         self.needs_reset = False
         return self.obs
 
@@ -166,16 +163,7 @@ class OffPolicyCollector:
         }
 
         stats = EpisodeStats()
-        self._ep_return += raw_reward
-        self._ep_length += 1
-        self._ep_success |= success
-        for env in done_rows:
-            stats.returns.append(float(self._ep_return[env]))
-            stats.lengths.append(int(self._ep_length[env]))
-            stats.successes.append(bool(self._ep_success[env]))
-        self._ep_return[done] = 0
-        self._ep_length[done] = 0
-        self._ep_success[done] = False
+        self._episodes.step(raw_reward, success, done, stats)
         if done_rows.size:
             policy.reset(env_ids=done_rows.tolist())
         self.obs = next_obs
