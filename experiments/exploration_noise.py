@@ -10,6 +10,9 @@ dimensions only (`--dims`: pos, rot, grip, all), on seeds no training, selection
     python experiments/exploration_noise.py run --log_std=-1,-2,-3 --seed=400000 --episodes=64
     python experiments/exploration_noise.py run --log_std=-2 --dims=pos,rot --seed=400000 --episodes=64
     python experiments/exploration_noise.py run --deterministic --seed=400000 --episodes=64
+    # another base or noise shape: policy flags as `lerobot-korr-train` takes them, under a --name
+    python experiments/exploration_noise.py run --name=det_chunk_arm --log_std=-3 \
+        --set=--policy.base_noise_scheduler=DDIM --set=--policy.base_initial_noise=zero ...
     python experiments/exploration_noise.py report   # results/exploration_noise_one_leg_low.md
 
 Each setting is one JSON record under results/exploration_noise/ (skipped when it exists).
@@ -35,13 +38,26 @@ DIMS = {
 }
 
 
-def record_path(out: Path, log_std: float | None, dims: str, seed: int, episodes: int) -> Path:
+def record_path(
+    out: Path, log_std: float | None, dims: str, seed: int, episodes: int, name: str | None = None
+) -> Path:
     noise = "mean" if log_std is None else f"logstd{log_std:+g}_{dims}"
-    return out / f"{noise}_{seed}_{episodes}.json"
+    return out / f"{name + '_' if name else ''}{noise}_{seed}_{episodes}.json"
 
 
-def measure(base: str, log_std: float | None, dims: str, seed: int, episodes: int, num_envs: int) -> dict:
-    """Episodes seed..seed+episodes-1 of the fresh korr, sampled at `log_std` on `dims` (None: the mean)."""
+def measure(
+    base: str,
+    log_std: float | None,
+    dims: str,
+    seed: int,
+    episodes: int,
+    num_envs: int,
+    flags: list[str] | None = None,
+    name: str | None = None,
+) -> dict:
+    """Episodes seed..seed+episodes-1 of the fresh korr, sampled at `log_std` on `dims` (None: the mean);
+    `flags` are policy flags as `lerobot-korr-train` takes them (another sampler of the base, noise held
+    over a chunk, fewer acted dimensions), recorded under `name`."""
     import draccus
     import torch
 
@@ -55,7 +71,7 @@ def measure(base: str, log_std: float | None, dims: str, seed: int, episodes: in
     cfg = draccus.parse(
         KORRTrainConfig,
         config_path=str(CONFIG),
-        args=[f"--policy.base_policy_path={base}", "--output_dir=/nonexistent-unused"],
+        args=[f"--policy.base_policy_path={base}", "--output_dir=/nonexistent-unused", *(flags or [])],
     )
     torch.set_num_threads(1)
     policy = KORRPolicy(cfg.policy).eval()
@@ -85,6 +101,9 @@ def measure(base: str, log_std: float | None, dims: str, seed: int, episodes: in
     k = int(sum(stats.successes))
     return {
         "base": base,
+        "name": name,
+        "flags": list(flags or []),
+        "exploration_noise": cfg.policy.exploration_noise,
         "log_std": log_std,
         "dims": None if log_std is None else dims,
         "action_scale": cfg.policy.action_scale,
@@ -105,32 +124,35 @@ def report(out: Path) -> str:
     groups: dict[tuple, list[dict]] = {}
     for path in sorted(out.glob("*.json")):
         rec = json.loads(path.read_text())
-        groups.setdefault((rec["log_std"], rec["dims"]), []).append(rec)
+        groups.setdefault((rec.get("name"), rec["log_std"], rec["dims"]), []).append(rec)
     lines = [
         "# Exploration noise against the committed base, one_leg low w/o",
         "",
         "A fresh `korr` (zero residual mean) executing PPO's sampled actions, noise std",
         "`action_scale * exp(log_std)` of the normalized action on the named dimensions;",
         "`python experiments/exploration_noise.py run ...` / `report`; records: results/exploration_noise/.",
+        "Rows with a setting name ran the policy flags their records list (e.g. the deterministic base and",
+        "noise held over each chunk); compare rows only within one setting and machine (records say which).",
         "",
-        "| residual | noise std (normalized) | successes | success % [95 % CI] | seeds |",
-        "|---|---|---|---|---|",
+        "| setting | residual | noise std (normalized) | successes | success % [95 % CI] | seeds |",
+        "|---|---|---|---|---|---|",
     ]
 
     def order(key: tuple) -> tuple:
-        log_std, dims = key
-        return (log_std is not None, -(log_std or 0.0), dims or "")
+        name, log_std, dims = key
+        return (name or "", log_std is not None, -(log_std or 0.0), dims or "")
 
     for key in sorted(groups, key=order):
         recs = groups[key]
         k, n = sum(r["successes"] for r in recs), sum(r["episodes"] for r in recs)
         lo, hi = wilson_interval(k, n)
-        log_std, dims = key
+        name, log_std, dims = key
         label = "mean (the base)" if log_std is None else f"sampled, log std {log_std:g}, {dims}"
         std = "0" if log_std is None else f"{recs[0]['action_scale'] * math.exp(log_std):.4f}"
         seeds = ", ".join(f"{r['seeds'][0]}–{r['seeds'][1]}" for r in recs)
         cell = f"{100 * k / n:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
-        lines.append(f"| {label} | {std} | {k}/{n} | {cell} | {seeds} |")
+        setting = name or "committed base, per-step noise"
+        lines.append(f"| {setting} | {label} | {std} | {k}/{n} | {cell} | {seeds} |")
     return "\n".join(lines) + "\n"
 
 
@@ -147,7 +169,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=64)
     parser.add_argument("--num_envs", type=int, default=16)
     parser.add_argument("--out", type=Path, default=OUT)
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="FLAG", help="a policy flag, e.g. --set=--policy.x=y"
+    )
+    parser.add_argument("--name", help="the setting's name (required with --set): records and report rows")
     args = parser.parse_args(argv)
+    if args.set and not args.name:
+        parser.error("--set needs --name: records of different settings must not share a file")
     if args.stage == "report":
         REPORT.write_text(report(args.out))
         print(REPORT.read_text())
@@ -164,11 +192,11 @@ def main(argv: list[str] | None = None) -> None:
     from lerobot_korr.rl.evaluation import write_json_record
 
     for log_std, d in settings:
-        path = record_path(args.out, log_std, d, args.seed, args.episodes)
+        path = record_path(args.out, log_std, d, args.seed, args.episodes, args.name)
         if path.exists():
             print(f"{path.relative_to(REPO) if path.is_relative_to(REPO) else path}: exists")
             continue
-        rec = measure(args.base, log_std, d, args.seed, args.episodes, args.num_envs)
+        rec = measure(args.base, log_std, d, args.seed, args.episodes, args.num_envs, args.set, args.name)
         write_json_record(path, rec)
         keys = ("log_std", "dims", "seeds", "successes", "episodes", "wall_s")
         print(json.dumps({k: rec[k] for k in keys}))

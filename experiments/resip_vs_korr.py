@@ -251,12 +251,16 @@ def final_policy(exp: Experiment, variant: str) -> Path:
     return run_dir(exp, variant) / "checkpoints" / f"{iterations_for(exp):06d}" / "pretrained_model"
 
 
+def setting_name(randomness: str, disturbed: bool) -> str:
+    return f"{randomness}_{'w' if disturbed else 'wo'}"
+
+
 def record_path(exp: Experiment, name: str, randomness: str, disturbed: bool) -> Path:
-    return exp.results / "eval" / f"{name}_{randomness}_{'w' if disturbed else 'wo'}.json"
+    return exp.results / "eval" / f"{name}_{setting_name(randomness, disturbed)}.json"
 
 
 def chunk_path(exp: Experiment, name: str, randomness: str, disturbed: bool, start: int) -> Path:
-    return exp.results / "eval" / "chunks" / f"{name}_{randomness}_{'w' if disturbed else 'wo'}_{start}.json"
+    return exp.results / "eval" / "chunks" / f"{name}_{setting_name(randomness, disturbed)}_{start}.json"
 
 
 def residual_is_zero(policy: Path) -> bool:
@@ -321,20 +325,29 @@ def check_fingerprint(exp: Experiment, name: str, policy: Path) -> str:
     return now
 
 
-def evaluate(exp: Experiment, variants: list[str]) -> None:
-    """Each policy in its settings, chunk by chunk; a setting's record pools its chunks."""
+def evaluate(exp: Experiment, variants: list[str], only: list[str] | None = None) -> None:
+    """Each policy in its settings (`only`: those named, e.g. ["low_wo"]). Within a setting the policies
+    take turns chunk by chunk, so an interrupted evaluation leaves them paired on the same seeds; a
+    setting's record pools its chunks."""
     from lerobot_korr.rl.evaluation import pooled_record, write_json_record
 
-    for name, (policy, settings) in policies_to_evaluate(exp, variants).items():
-        for randomness, disturbed in settings:
+    found = policies_to_evaluate(exp, variants)
+    for randomness, disturbed in SETTINGS:
+        if only is not None and setting_name(randomness, disturbed) not in only:
+            continue
+        todo = {}
+        for name, (policy, settings) in found.items():
             out = record_path(exp, name, randomness, disturbed)
-            if out.exists() and json.loads(out.read_text())["episodes"] == exp.n_episodes:
+            if (randomness, disturbed) not in settings or (
+                out.exists() and json.loads(out.read_text())["episodes"] == exp.n_episodes
+            ):
                 continue
-            sha256 = check_fingerprint(exp, name, policy)
-            chunks = []
-            for start in range(EVAL_SEED, EVAL_SEED + exp.n_episodes, exp.chunk):
-                chunks.append(chunk_path(exp, name, randomness, disturbed, start))
-                if chunks[-1].exists():
+            todo[name] = (policy, out, check_fingerprint(exp, name, policy))
+        starts = range(EVAL_SEED, EVAL_SEED + exp.n_episodes, exp.chunk)
+        for start in starts:
+            for name, (policy, _, _) in todo.items():
+                chunk = chunk_path(exp, name, randomness, disturbed, start)
+                if chunk.exists():
                     continue
                 _run(
                     [
@@ -348,9 +361,11 @@ def evaluate(exp: Experiment, variants: list[str]) -> None:
                         f"--n_episodes={min(exp.chunk, EVAL_SEED + exp.n_episodes - start)}",
                         "--torch_num_threads=1",
                         *exp.env_flags,
-                        f"--output={shown(chunks[-1])}",
+                        f"--output={shown(chunk)}",
                     ]
                 )
+        for name, (_, out, sha256) in todo.items():
+            chunks = [chunk_path(exp, name, randomness, disturbed, start) for start in starts]
             if all(chunk.exists() for chunk in chunks):
                 pooled = pooled_record([json.loads(chunk.read_text()) for chunk in chunks])
                 write_json_record(out, {**pooled, "policy_sha256": sha256})
@@ -770,6 +785,11 @@ def main(argv: list[str] | None = None) -> None:
         "horizon",
     ):
         parser.add_argument(f"--{name}", type=int, default=getattr(defaults, name))
+    parser.add_argument(
+        "--settings",
+        help="evaluate: only these settings, comma-separated, of "
+        + ", ".join(setting_name(r, d) for r, d in SETTINGS),
+    )
     parser.add_argument("--env_flags", type=shlex.split, default=[], help="for every command, one string")
     parser.add_argument("--train_flags", type=shlex.split, default=[], help="for training, one string")
     args = parser.parse_args(argv)
@@ -777,13 +797,18 @@ def main(argv: list[str] | None = None) -> None:
     unknown = sorted(set(variants) - set(VARIANTS))
     if unknown:
         parser.error(f"unknown variants {unknown}; valid: {', '.join(VARIANTS)}, or base alone")
-    exp = Experiment(**{k: v for k, v in vars(args).items() if k not in ("stage", "variants")})
+    only = None if args.settings is None else args.settings.split(",")
+    valid = [setting_name(r, d) for r, d in SETTINGS]
+    if only is not None and sorted(set(only) - set(valid)):
+        parser.error(f"unknown settings {sorted(set(only) - set(valid))}; valid: {', '.join(valid)}")
+    skip = ("stage", "variants", "settings")
+    exp = Experiment(**{k: v for k, v in vars(args).items() if k not in skip})
     if args.stage == "status":
         status(exp, variants)
     if args.stage in ("train", "all"):
         train(exp, variants)
     if args.stage in ("evaluate", "all"):
-        evaluate(exp, variants)
+        evaluate(exp, variants, only)
     if args.stage in ("report", "all"):
         report(exp, variants)
 

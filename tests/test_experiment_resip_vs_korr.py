@@ -170,6 +170,10 @@ def _policy_folder(path: Path, weights: bytes = b"w") -> Path:
     return path
 
 
+def _flag(command: list[str], name: str) -> str:
+    return next(arg.split("=", 1)[1] for arg in command if arg.startswith(name + "="))
+
+
 def _fake_eval(commands: list[list[str]]):
     """Stands in for `lerobot-korr-eval`: records the command and writes a chunk record (success on even
     seeds) where it was asked to."""
@@ -230,8 +234,8 @@ def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, mo
     (runs / "resip" / "checkpoints" / "last").unlink()
     final = _policy_folder(runs / "resip" / "checkpoints" / "000090" / "pretrained_model")
     (runs / "resip" / "checkpoints" / "last").symlink_to("000090")
-    # Interrupted after one chunk of resip's first policy (its last checkpoint) and setting: rerun, it
-    # continues from the second chunk; then come the best policy's settings.
+    # Interrupted after the first chunk (its last checkpoint's, low w/o): rerun, the best policy catches up
+    # on that chunk, then the two take turns chunk by chunk, setting by setting (the last has no med ones).
     original = exp_mod._run
 
     def stop_after_first(command):
@@ -244,9 +248,16 @@ def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, mo
     monkeypatch.setattr(exp_mod, "_run", original)
     commands.clear()
     exp_mod.main(["evaluate", "--variants=resip", *common])
-    assert len(commands) == 2 * 3 - 1 + 4 * 3 and "--seed=500004" in commands[0]
-    assert all(f"--policy.path={final}" in c for c in commands[:5])
-    assert all(f"--policy.path={best}" in c for c in commands[5:])
+    assert len(commands) == 2 * 3 - 1 + 4 * 3
+    who = [("final" if f"--policy.path={final}" in c else "best", _flag(c, "--seed")) for c in commands]
+    assert who[:5] == [
+        ("best", "500000"),
+        ("final", "500004"),
+        ("best", "500004"),
+        ("final", "500008"),
+        ("best", "500008"),
+    ]
+    assert [w for w, _ in who].count("final") == 2 * 3 - 1
     assert not (results / "eval" / "resip_final_med_wo.json").exists()
 
     # A retrained best with a chunk left to do is refused: its chunks would pool with the old one's.
@@ -264,6 +275,21 @@ def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, mo
     commands.clear()
     exp_mod.main(["evaluate", "--variants=resip", *common])
     assert len(commands) == 4 * 3 + 2 * 3 and not any(f"--policy.path={best}" in c for c in commands)
+
+
+def test_evaluate_runs_only_the_named_settings(tmp_path, monkeypatch):
+    exp_mod = load_experiment("resip_vs_korr")
+    commands: list[list[str]] = []
+    monkeypatch.setattr(exp_mod, "_run", _fake_eval(commands))
+    results = tmp_path / "results"
+    base = _policy_folder(tmp_path / "base")
+    common = [f"--runs={tmp_path / 'runs'}", f"--results={results}", f"--base={base}", "--n_episodes=4"]
+    exp_mod.main(["evaluate", "--variants=base", "--settings=low_wo,med_w", *common])
+    written = sorted(p.name for p in (results / "eval").glob("*.json"))
+    assert written == ["base_low_wo.json", "base_med_w.json"]
+    assert len(commands) == 2
+    with pytest.raises(SystemExit):
+        exp_mod.main(["evaluate", "--variants=base", "--settings=low_without", *common])
 
 
 def test_deterministic_variants_are_measured_against_their_own_base(tmp_path, monkeypatch):
