@@ -23,6 +23,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -111,6 +113,8 @@ def measure(
         "episodes": episodes,
         "successes": k,
         "success": k / episodes,
+        # Per seed, in order: two settings on the same seeds pair episode by episode (McNemar).
+        "episode_success": [bool(s) for s in stats.successes],
         "ci95": list(wilson_interval(k, episodes)),
         "wall_s": round(time.perf_counter() - start, 1),
         "git_revision": git_revision(REPO),
@@ -134,8 +138,8 @@ def report(out: Path) -> str:
         "Rows with a setting name ran the policy flags their records list (e.g. the deterministic base and",
         "noise held over each chunk); compare rows only within one setting and machine (records say which).",
         "",
-        "| setting | residual | noise std (normalized) | successes | success % [95 % CI] | seeds |",
-        "|---|---|---|---|---|---|",
+        "| setting | residual | noise std (normalized) | successes | success % [95 % CI] | seeds | machine |",
+        "|---|---|---|---|---|---|---|",
     ]
 
     def order(key: tuple) -> tuple:
@@ -152,7 +156,8 @@ def report(out: Path) -> str:
         seeds = ", ".join(f"{r['seeds'][0]}–{r['seeds'][1]}" for r in recs)
         cell = f"{100 * k / n:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
         setting = name or "committed base, per-step noise"
-        lines.append(f"| {setting} | {label} | {std} | {k}/{n} | {cell} | {seeds} |")
+        machine = ", ".join(sorted({r.get("machine", {}).get("cpu", "?") for r in recs}))
+        lines.append(f"| {setting} | {label} | {std} | {k}/{n} | {cell} | {seeds} | {machine} |")
     return "\n".join(lines) + "\n"
 
 
@@ -197,6 +202,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{path.relative_to(REPO) if path.is_relative_to(REPO) else path}: exists")
             continue
         rec = measure(args.base, log_std, d, args.seed, args.episodes, args.num_envs, args.set, args.name)
+        rec["command"] = shlex.join(["python", "experiments/exploration_noise.py", *(argv or sys.argv[1:])])
         write_json_record(path, rec)
         keys = ("log_std", "dims", "seeds", "successes", "episodes", "wall_s")
         print(json.dumps({k: rec[k] for k in keys}))

@@ -99,9 +99,10 @@ VARIANTS["resip_det"] = ["--policy.dynamics=none", *REFINE_FLAGS]
 VARIANTS["korr_stable_det"] = ["--policy.dynamics=koopman", "--policy.koopman_operator=stable", *REFINE_FLAGS]
 # Issue 30: the off-policy learner (docs/off_policy.md) on the same deterministic base, with ResFiT's
 # demonstrations in the replay (`DEMOS`, collected by the `train` stage before the first TD3 run). Its
-# exploration is PPO's measured size (0.1 * e^-3 = 0.005 of the normalized action, held over each chunk,
-# on the arm's dimensions): ResFiT's 0.05 is the size that took this base from 6/64 to 1/64
-# (results/exploration_noise_one_leg_low.md).
+# exploration, 0.0135 of the normalized action held over each chunk on the arm's dimensions, is the
+# largest size this base was measured to survive (results/exploration_noise_one_leg_low.md, setting
+# det_chunk_arm: 12/64 against the base's 7/64 on the same seeds; 0.037 took it to 2/64, so ResFiT's 0.05
+# would leave the critic no wins to learn from).
 DEMOS = "runs/resip_vs_korr/demos/one_leg_low300"
 DEMO_COMMAND = [
     "lerobot-korr-collect",
@@ -118,8 +119,8 @@ TD3_FLAGS = [
     "--policy.residual_squash=tanh",
     "--policy.exploration_noise=chunk",
     "--policy.residual_action_dims=[0,1,2,3,4,6,7]",
-    "--td3.exploration_std_start=0.005",
-    "--td3.exploration_std_end=0.005",
+    "--td3.exploration_std_start=0.0135",
+    "--td3.exploration_std_end=0.0135",
     f"--td3.demo_datasets=[{DEMOS}]",
 ]
 VARIANTS["resip_td3"] = ["--policy.dynamics=none", *TD3_FLAGS]
