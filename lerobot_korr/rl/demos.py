@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
+from tqdm import tqdm
 
 from lerobot_korr.rl.replay import TransitionReplay
 
@@ -142,11 +143,14 @@ def relabel_base_actions(policy: Any, normalized: dict[str, Tensor], episode: Te
     device = base.device
     devices = [device] if device.type == "cuda" else []
     out = []
-    with torch.random.fork_rng(devices=devices):
+    # The base runs once per demo frame: minutes for a few hundred episodes on a CPU, so it shows a bar.
+    progress = tqdm(total=n, desc="relabel demos", unit="frame", disable=n <= RELABEL_BATCH)
+    with torch.random.fork_rng(devices=devices), progress:
         torch.manual_seed(seed)
         for start in range(0, n, RELABEL_BATCH):
             rows = {k: v[start : start + RELABEL_BATCH].to(device) for k, v in inputs.items()}
             out.append(policy.fresh_chunk_actions(rows).float().cpu())
+            progress.update(min(RELABEL_BATCH, n - start))
     return torch.cat(out) if out else torch.zeros(0, policy.action_dim)
 
 
