@@ -122,6 +122,8 @@ TD3_FLAGS = [
     "--td3.exploration_std_start=0.0135",
     "--td3.exploration_std_end=0.0135",
     f"--td3.demo_datasets=[{DEMOS}]",
+    # Both variants relabel the same demos with the same base: the second reads the first's result.
+    f"--td3.demo_relabel_cache={DEMOS}_relabel_cache",
 ]
 VARIANTS["resip_td3"] = ["--policy.dynamics=none", *TD3_FLAGS]
 VARIANTS["korr_stable_td3"] = ["--policy.dynamics=koopman", "--policy.koopman_operator=stable", *TD3_FLAGS]

@@ -562,6 +562,58 @@ def test_td3_learns_to_correct_the_base_on_a_dense_point_task(tmp_path, base_dir
     assert evals[-1] > evals[0] + 0.3 * abs(evals[0]), evals
 
 
+def test_relabelled_demo_actions_are_cached_by_what_they_depend_on(tmp_path, monkeypatch):
+    """A second load on the same base, sampler, frames and seed reads the cache instead of running the
+    base; another seed or another sampler (a DDPM base draws noise) is relabelled afresh."""
+    from lerobot_korr.policy.configuration_korr import KORRConfig
+    from lerobot_korr.policy.modeling_korr import KORRPolicy
+    from lerobot_korr.rl import demos as demos_module
+
+    base = make_tiny_base(tmp_path / "base", n_obs_steps=2, n_action_steps=1)
+    root = write_point_demos(tmp_path / "demos", episodes=2, failed=1)
+    cache = tmp_path / "cache"
+
+    def policy(scheduler: str) -> KORRPolicy:
+        return KORRPolicy(
+            KORRConfig(
+                device="cpu",
+                base_policy_path=str(base),
+                base_noise_scheduler=scheduler,
+                obs_lift_dim=16,
+                lift_hidden_dims=(32,),
+                actor_hidden_size=32,
+                critic_hidden_size=32,
+            )
+        )
+
+    def load(p: KORRPolicy, seed: int) -> torch.Tensor:
+        replay = demos_module.load_demo_replay(
+            p, [str(root)], None, n_step=3, gamma=0.99, truncation_as_done=False, seed=seed, cache_dir=cache
+        )
+        return replay.newest(replay.rows)["a_base"]
+
+    calls = []
+    original = KORRPolicy.fresh_chunk_actions
+
+    def counted(self, history):
+        calls.append(len(next(iter(history.values()))))
+        return original(self, history)
+
+    monkeypatch.setattr(KORRPolicy, "fresh_chunk_actions", counted)
+    ddpm = policy("DDPM")
+    first = load(ddpm, seed=0)
+    assert calls and len(list(cache.glob("*.safetensors"))) == 1
+    calls.clear()
+    again = load(policy("DDPM"), seed=0)  # a fresh policy object on the same base: a cache hit
+    assert calls == [] and torch.equal(again, first)
+    other_seed = load(ddpm, seed=1)
+    assert calls and not torch.allclose(other_seed, first)  # DDPM's noise differs with the seed
+    calls.clear()
+    load(policy("DDIM"), seed=0)
+    assert calls and len(list(cache.glob("*.safetensors"))) == 3
+    assert not list(cache.glob("*.tmp"))
+
+
 def test_a_demo_dataset_that_does_not_fit_the_base_is_refused_by_name(tmp_path, base_dir):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

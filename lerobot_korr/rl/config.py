@@ -44,6 +44,7 @@ RESUMABLE_FIELDS = (
     # budget); the evaluation itself (seeds, episodes, disturbance) is part of the experiment.
     "eval.freq",
     "eval.num_envs",
+    "td3.demo_relabel_cache",
     "policy.device",
     "policy.use_amp",
     "policy.push_to_hub",
@@ -173,6 +174,11 @@ class TD3Config:
     demo_datasets: list[str] = field(default_factory=list)
     # Use at most this many (first) episodes of each demo dataset; `None` takes all.
     demo_episodes: int | None = None
+    # A folder where the demos' relabelled base actions are kept, keyed by everything they depend on (the
+    # base's weights and sampler, the frames, the seed): a later run on the same base and demos reads them
+    # instead of running the base over every frame again (tens of minutes for 300 episodes on 2 cores).
+    # `None` relabels in every run. Where it is does not change a run, so a resume may name another.
+    demo_relabel_cache: str | None = None
     # Share of every update batch drawn from the online replay, the rest from the demos (LeRobot's
     # `OnlineOfflineMixer.online_ratio`; ResFiT's offline_fraction 0.5). Without demos every row is online.
     online_ratio: float = 0.5

@@ -22,6 +22,11 @@ A demo transition at frame t of an episode of T frames holds:
   success (`next.success`, or a reward > 0 without it) or when `truncation_as_done`, and otherwise left out,
   the frame before it then ending the episode as a cut (bootstrapped from the last frame's state).
 
+The relabelling runs the base once per demo frame (tens of minutes for 300 episodes on 2 CPU cores). With a
+`cache_dir` its result is kept there under a key of everything that determines it (the base's weights and
+sampler, the frames it read, the seed, the batch size and the library versions), so a second run on the
+same base and demos (another variant, a rerun) reads it instead.
+
 Why not LeRobot's `ReplayBuffer.from_lerobot_dataset`: it reads the dataset one `dataset[i]` at a time,
 stores the dataset's own action with no base action, and counts every episode end as done and truncated
 at once. The columns are read here in one pass and the base runs batched over all frames.
@@ -29,7 +34,10 @@ at once. The columns are read here in one pass and the base runs batched over al
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
+import os
 from pathlib import Path
 from typing import Any
 
@@ -127,18 +135,66 @@ def history_index(episode: Tensor, n_obs_steps: int) -> Tensor:
 
 
 @torch.no_grad()
-def relabel_base_actions(policy: Any, normalized: dict[str, Tensor], episode: Tensor, seed: int) -> Tensor:
+def relabel_key(policy: Any, inputs: dict[str, Tensor], seed: int) -> str:
+    """A sha256 of everything the relabelled actions depend on: the base's weights, its own config and the
+    sampler the `korr` config sets on it, the input rows, the seed, the batch size and library versions."""
+    import diffusers
+    import lerobot
+
+    digest = hashlib.sha256()
+    base = policy.frozen_base
+    for name, tensor in sorted(base.policy.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    # The base's path is left out (its weights are hashed): the same base in another clone shares entries.
+    sampler = {
+        k: v for k, v in vars(policy.config).items() if k.startswith("base_") and k != "base_policy_path"
+    }
+    described = {
+        "base_config": _jsonable(vars(base.config)),
+        "sampler": _jsonable(sampler),
+        "seed": seed,
+        "batch": RELABEL_BATCH,
+        "versions": [torch.__version__, lerobot.__version__, diffusers.__version__],
+    }
+    digest.update(json.dumps(described, sort_keys=True).encode())
+    for key in sorted(inputs):
+        digest.update(key.encode())
+        digest.update(inputs[key].detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _jsonable(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=repr))
+
+
+def relabel_base_actions(
+    policy: Any,
+    normalized: dict[str, Tensor],
+    episode: Tensor,
+    seed: int,
+    cache_dir: str | Path | None = None,
+) -> Tensor:
     """The base's action (N, A) at every frame: the first action of a fresh chunk from the frame's
     observation history (module docstring). `normalized`: the base's input columns (N, ...), normalized.
 
     The base's sampler draws noise from the global RNG; it runs under a forked RNG seeded with `seed`, so
-    the relabelling is the same every time and leaves the run's random streams untouched."""
+    the relabelling is the same every time and leaves the run's random streams untouched. With `cache_dir`
+    the result is read from there when an earlier run computed it (`relabel_key`), else computed and kept."""
     base = policy.frozen_base
     if base.takes_history:
         index = history_index(episode, base.n_obs_steps)
         inputs = {k: v[index] for k, v in normalized.items()}
     else:
         inputs = dict(normalized)
+    cached = None
+    if cache_dir is not None:
+        cached = Path(cache_dir).expanduser() / f"{relabel_key(policy, inputs, seed)}.safetensors"
+        if cached.exists():
+            from safetensors.torch import load_file
+
+            logger.info("Demo base actions read from %s", cached)
+            return load_file(cached)["a_base"]
     n = episode.shape[0]
     device = base.device
     devices = [device] if device.type == "cuda" else []
@@ -151,11 +207,23 @@ def relabel_base_actions(policy: Any, normalized: dict[str, Tensor], episode: Te
             rows = {k: v[start : start + RELABEL_BATCH].to(device) for k, v in inputs.items()}
             out.append(policy.fresh_chunk_actions(rows).float().cpu())
             progress.update(min(RELABEL_BATCH, n - start))
-    return torch.cat(out) if out else torch.zeros(0, policy.action_dim)
+    actions = torch.cat(out) if out else torch.zeros(0, policy.action_dim)
+    if cached is not None:
+        from safetensors.torch import save_file
+
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        partial = cached.with_name(f"{cached.name}.{os.getpid()}.tmp")
+        save_file({"a_base": actions.contiguous()}, str(partial))
+        partial.replace(cached)  # atomic: a reader never sees half a file
+    return actions
 
 
 def demo_transitions(
-    policy: Any, columns: dict[str, Tensor], truncation_as_done: bool, seed: int
+    policy: Any,
+    columns: dict[str, Tensor],
+    truncation_as_done: bool,
+    seed: int,
+    cache_dir: str | Path | None = None,
 ) -> dict[str, Tensor]:
     """The demo transitions (M, 1, ...) of one dataset's columns, as `TransitionReplay.add_rows` takes
     them (see the module docstring for what each holds)."""
@@ -165,7 +233,7 @@ def demo_transitions(
     normalized = base.preprocess({k: columns[k] for k in base.input_keys})
     normalized = {k: normalized[k].float() for k in base.input_keys}
     x = policy.normalized_state(normalized).cpu()
-    a_base = relabel_base_actions(policy, normalized, episode, seed)
+    a_base = relabel_base_actions(policy, normalized, episode, seed, cache_dir)
     a_exe = executed_normalized_action(policy, columns["action"])
     if "next.reward" in columns:
         reward = columns["next.reward"]
@@ -210,9 +278,11 @@ def load_demo_replay(
     truncation_as_done: bool,
     seed: int,
     generator: torch.Generator | None = None,
+    cache_dir: str | Path | None = None,
 ) -> TransitionReplay | None:
     """A replay of every listed dataset's demo transitions (one column; episodes one after another, each
-    ended at its last transition), or None when `datasets` is empty."""
+    ended at its last transition), or None when `datasets` is empty. `cache_dir`: where relabelled base
+    actions are kept across runs (`relabel_base_actions`)."""
     if not datasets:
         return None
     base = policy.frozen_base
@@ -229,7 +299,7 @@ def load_demo_replay(
         columns = read_columns(dataset, [*base.input_keys, "action"], max_episodes)
         if columns["episode_index"].numel() == 0:
             raise ValueError(f"demo dataset {name} has no frames")
-        part = demo_transitions(policy, columns, truncation_as_done, seed + i)
+        part = demo_transitions(policy, columns, truncation_as_done, seed + i, cache_dir)
         episodes = int(torch.unique_consecutive(columns["episode_index"]).numel())
         logger.info("Demo dataset %s: %d episodes, %d transitions", name, episodes, part["x"].shape[0])
         parts.append(part)

@@ -248,6 +248,7 @@ class TD3Algorithm(Algorithm):
                 td3.truncation_as_done,
                 seed=cfg.seed,
                 generator=trainer.generator,
+                cache_dir=td3.demo_relabel_cache,
             )
         self.mixer = OnlineOfflineMixer(
             self.replay,  # type: ignore[arg-type]  (duck-typed: `sample(batch_size) -> BatchTransition`)
