@@ -134,7 +134,6 @@ def history_index(episode: Tensor, n_obs_steps: int) -> Tensor:
     return torch.maximum(frame[:, None] - lags[None, :], start_of[:, None])
 
 
-@torch.no_grad()
 def relabel_key(policy: Any, inputs: dict[str, Tensor], seed: int) -> str:
     """A sha256 of everything the relabelled actions depend on: the base's weights, its own config and the
     sampler the `korr` config sets on it, the input rows, the seed, the batch size and library versions."""
@@ -168,6 +167,7 @@ def _jsonable(value: Any) -> Any:
     return json.loads(json.dumps(value, default=repr))
 
 
+@torch.no_grad()
 def relabel_base_actions(
     policy: Any,
     normalized: dict[str, Tensor],
