@@ -18,7 +18,16 @@ import numpy as np
 import pytest
 import torch
 from policy_fixtures import make_diffusion_base, random_observation
-from rl_fixtures import ACTION_DIM, ENV_DIM, STATE_DIM, PointEnvConfig, PointVecEnv
+from rl_fixtures import (
+    ACTION_DIM,
+    ENV_DIM,
+    STATE_DIM,
+    PointEnvConfig,
+    PointVecEnv,
+    checkpoint_weights,
+    metric_rows,
+    train_config,
+)
 
 from lerobot_korr.envs import make_vector_env
 from lerobot_korr.envs.configs import FurnitureEnvConfig
@@ -312,3 +321,64 @@ def test_refused_combinations_name_themselves(base_dir, furniture_envs):
         RolloutCollector(
             point, policy, 2, "cpu", 0.99, 0.95, RewardNormalizer(2, 0.99, 10.0, False), overlap=True
         )
+
+
+def test_overlapped_training_run_gives_the_sequential_run(tmp_path, base_dir):
+    """`--overlap=true`: PPO's rollouts and the evaluations step the env groups apart, and the run's
+    metrics and weights are the sequential run's (to float32 rounding of the smaller batches)."""
+    from lerobot_korr.rl.checkpoint import last_checkpoint
+    from lerobot_korr.rl.trainer import default_make_policy, train
+
+    asked, whole_steps = [], {False: 0, True: 0}
+
+    class CountingEnv(BatchedVectorEnv):
+        """Counts steps of all envs together, which an overlapped loop never takes (its groups step)."""
+
+        def step(self, actions):
+            whole_steps[not self.step_in_caller] += 1
+            return super().step(actions)
+
+    def make_env(env_cfg, num_envs, num_workers, overlap=False):
+        asked.append(overlap)
+        return CountingEnv([PointEnv] * num_envs, num_workers=2, step_in_caller=not overlap)
+
+    def make_policy(cfg, pretrained_dir):
+        policy = default_make_policy(cfg, pretrained_dir)
+        # Noise as a function of each row's base action: the same in both loops, whatever the draw order.
+        policy.exploration_noise = lambda like: torch.sin(3.0 * like + 1.0)
+        return policy
+
+    deterministic = {"base_noise_scheduler": "DDIM", "base_initial_noise": "zero"}
+    runs = {}
+    for overlap in (False, True):
+        cfg = train_config(
+            tmp_path / str(overlap), base_dir, policy=deterministic, num_workers=2, overlap=overlap
+        )
+        train(cfg, make_policy=make_policy, make_env=make_env)
+        runs[overlap] = tmp_path / str(overlap) / "run"
+    assert asked == [False, True]
+    assert whole_steps[False] > 0 and whole_steps[True] == 0, whole_steps
+    sequential, overlapped = (metric_rows(runs[o]) for o in (False, True))
+    for key in ("train/episodes", "train/episode_length", "eval/episodes", "eval/episode_length"):
+        assert [r.get(key) for r in overlapped] == [r.get(key) for r in sequential], key
+    for key in ("loss/value", "loss/policy", "loss/dynamics", "ppo/approx_kl"):
+        got = [r[key] for r in overlapped[1:]]  # the start evaluation's row has no losses
+        want = [r[key] for r in sequential[1:]]
+        assert got == pytest.approx(want, rel=1e-4, abs=1e-5), key
+    w_seq, w_ovl = (checkpoint_weights(last_checkpoint(runs[o])) for o in (False, True))
+    for name in w_seq:
+        torch.testing.assert_close(w_ovl[name], w_seq[name], atol=1e-4, rtol=1e-4)
+
+
+def test_overlapped_training_is_refused_where_it_cannot_run(tmp_path, base_dir):
+    for overrides, named in (
+        ({"num_workers": 1}, r"overlap=true needs num_workers >= 2 and num_envs >= 2.*num_workers=1"),
+        ({"num_workers": 2, "num_envs": 1}, r"overlap=true needs num_workers >= 2.*num_envs=1"),
+        (
+            {"num_workers": 2, "algorithm": "td3", "policy": {"residual_squash": "tanh"}},
+            r"overlap=true steps PPO's rollouts only; --algorithm=td3",
+        ),
+    ):
+        cfg = train_config(tmp_path, base_dir, overlap=True, **overrides)
+        with pytest.raises(ValueError, match=named):
+            cfg.validate()

@@ -67,6 +67,11 @@ def test_budget_becomes_whole_iterations_with_spaced_clean_evaluations(tmp_path,
         QuickstartConfig(**{**cfg.__dict__, "num_envs": 8, "num_workers": 0}), base_dir
     )
     assert (overridden.num_envs, overridden.num_workers, overridden.num_iterations) == (8, 0, 6)
+    # --overlap reaches the training run where it can run there (PPO, 2 env workers), and only then.
+    assert not train_cfg.overlap
+    for workers, expected in ((2, True), (1, False)):
+        asked = QuickstartConfig(**{**cfg.__dict__, "overlap": True, "num_workers": workers})
+        assert train_config(asked, base_dir)[0].overlap is expected
 
     (tmp_path / "qs" / "train").mkdir(parents=True)
     (tmp_path / "qs" / "train" / "stray.txt").write_text("not a run")

@@ -460,6 +460,28 @@ def test_td3_resume_refuses_a_changed_config_naming_the_field(td3_run, tmp_path,
             train(cfg, make_env=make_point_env)
 
 
+def test_td3_critic_on_the_state_alone_reads_no_base_action(tmp_path, base_dir):
+    """ResFiT's critic, Q(x, a_exe): its heads are sized for the state and one action."""
+    cfg = td3_config(tmp_path, base_dir, td3={"critic_input": "state"}, num_iterations=1)
+    train(cfg, make_env=make_point_env)
+    state, _ = load_training_state(last_checkpoint(tmp_path / "run") / "training_state")
+    assert state["td3_critic"]["weights.0"].shape == (4, 58 + 10, 32)
+    assert state["td3_critic_target"]["weights.0"].shape == (4, 58 + 10, 32)
+
+
+def test_td3_residual_l2_weight_keeps_the_actor_near_the_base(tmp_path, base_dir):
+    """The same run with and without the penalty: with it the residual stays far smaller."""
+    sizes = {}
+    for weight in (0.0, 1e3):
+        td3 = {"residual_l2_weight": weight, "lr_actor": 1e-2}
+        cfg = td3_config(tmp_path / str(weight), base_dir, td3=td3, num_iterations=3)
+        train(cfg, make_env=make_point_env)
+        last = metric_rows(tmp_path / str(weight) / "run")[-1]
+        sizes[weight] = last["td3/residual_abs"]
+        assert (last["td3/residual_l2"] is None) == (weight == 0)  # NaN is written as null
+    assert sizes[0.0] > 0 and sizes[1e3] < 0.5 * sizes[0.0], sizes
+
+
 def test_td3_config_is_checked_field_by_field(tmp_path, base_dir):
     with pytest.raises(ValueError, match=r"td3\.n_step must be >= 1"):
         TD3Config(n_step=0)
@@ -467,6 +489,11 @@ def test_td3_config_is_checked_field_by_field(tmp_path, base_dir):
         TD3Config(online_ratio=1.5)
     with pytest.raises(ValueError, match=r"td3\.target_min_critics \(3\) must be <= td3\.num_critics \(2\)"):
         TD3Config(num_critics=2, target_min_critics=3)
+    choices = r"\('state', 'state_base_action'\)"
+    with pytest.raises(ValueError, match=rf"td3\.critic_input must be one of {choices}, got 'x'"):
+        TD3Config(critic_input="x")
+    with pytest.raises(ValueError, match=r"td3\.residual_l2_weight must be >= 0, got -1"):
+        TD3Config(residual_l2_weight=-1.0)
     cfg = td3_config(tmp_path, base_dir, policy={"residual_squash": "none"})
     with pytest.raises(ValueError, match="needs --policy.residual_squash=tanh"):
         cfg.validate()

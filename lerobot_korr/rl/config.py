@@ -20,6 +20,7 @@ from lerobot import envs
 from lerobot.configs.default import WandBConfig
 from lerobot.configs.policies import PreTrainedConfig
 
+from lerobot_korr.policy.configuration_korr import CRITIC_INPUT_CHOICES
 from lerobot_korr.rl.checkpoint import RUN_LOCK_NAME
 
 TRAIN_CONFIG_NAME = "train_config.json"
@@ -38,6 +39,8 @@ RESUMABLE_FIELDS = (
     "keep_last_n_checkpoints",
     "torch_num_threads",
     "num_workers",
+    # The overlapped loop fills the same buffers as the sequential one (tests/test_base_speed.py).
+    "overlap",
     "distributed_timeout_s",
     "wandb",
     # How often to evaluate goes with how far the run goes (the quickstart spaces its evaluations over the
@@ -219,7 +222,12 @@ class TD3Config:
     # off at UTD ratios 2 cores cannot afford; 2 and 2 is TD3's clipped double Q.
     num_critics: int = 2
     target_min_critics: int = 2
-    # Each head: an MLP on [x, a_base, a_exe] with `critic_num_layers` hidden layers of this width, each
+    # What each head reads besides the executed action: "state_base_action" ([x, a_base, a_exe]: the base's
+    # action told apart from the residual's, as the actor reads it) or "state" ([x, a_exe]: ResFiT's critic,
+    # whose q_agent passes the observation and the combined action only). The policy's own critic_input
+    # names the same choices for PPO's V.
+    critic_input: str = "state_base_action"
+    # Each head: an MLP on its input with `critic_num_layers` hidden layers of this width, each
     # followed by LayerNorm (with `critic_layer_norm`) and ReLU. ResFiT: 1024 wide, 2 layers, LayerNorm;
     # 1024 x 10 heads costs 6x 256 x 10 an update on 2 cores (`results/bench_td3_2core.txt`).
     critic_hidden_size: int = 256
@@ -237,6 +245,11 @@ class TD3Config:
     max_grad_norm: float = 1.0
     # Weight of the Koopman (or MLP) dynamics loss on the replay minibatches, every update.
     dynamics_coef: float = 1.0
+    # Weight w of an L2 penalty on the residual in the actor's loss, -Q + w * mean(r^2) with r the
+    # executed residual (action_scale * tanh(mu)) in normalized action units: it keeps the actor near the
+    # base where the critic has seen few actions. A Q slope g along r is balanced at r = g / (2 w). ResFiT's
+    # action_l2_reg_weight; 0 (its default) leaves the loss plain TD3's.
+    residual_l2_weight: float = 0.0
     # End an episode cut at its cap as terminal (no bootstrap). Off (ResFiT): the target bootstraps from
     # the episode's last observation, with the base's action there taken as the first of a fresh chunk.
     truncation_as_done: bool = False
@@ -274,6 +287,7 @@ class TD3Config:
             "exploration_std_start",
             "exploration_std_end",
             "target_noise_clip",
+            "residual_l2_weight",
         ):
             if getattr(self, name) < 0:
                 problems.append(f"td3.{name} must be >= 0, got {getattr(self, name)}")
@@ -281,6 +295,10 @@ class TD3Config:
             problems.append(
                 f"td3.target_min_critics ({self.target_min_critics}) must be <= td3.num_critics "
                 f"({self.num_critics})"
+            )
+        if self.critic_input not in CRITIC_INPUT_CHOICES:
+            problems.append(
+                f"td3.critic_input must be one of {CRITIC_INPUT_CHOICES}, got {self.critic_input!r}"
             )
         if self.demo_episodes is not None and self.demo_episodes < 1:
             problems.append(f"td3.demo_episodes must be >= 1 or null, got {self.demo_episodes}")
@@ -366,6 +384,12 @@ class KORRTrainConfig:
     # others step theirs; several envs each). 2 fits a 2-core machine; 0 or 1 steps every env in the
     # trainer process. With several trainer processes on a machine, give each its group of cores.
     num_workers: int = 2
+    # Step the envs in two groups apart, one group's physics running while the policy decides for the
+    # other (docs/speed.md), in PPO's rollouts and the training-time evaluations. It needs `num_workers`
+    # >= 2 (all of them env subprocesses then) and 2 envs a process; every rollout row is the sequential
+    # loop's. Off by default: on a loaded 2-core machine it was not faster
+    # (results/bench_train_overlap_2core.txt).
+    overlap: bool = False
     # Env steps per env per iteration; `None` uses the env's `episode_length` (one full episode, as ResiP).
     # For td3 an iteration is this many vector-env steps with the updates interleaved at `td3.utd_ratio`;
     # evaluation, checkpoints and metrics rows come at iteration ends for both learners.
@@ -425,6 +449,9 @@ class KORRTrainConfig:
             raise ValueError(f"algorithm must be one of {ALGORITHM_CHOICES}, got {self.algorithm!r}")
         if self.algorithm == "td3":
             self._validate_td3()
+        refusal = self.overlap_refusal()
+        if self.overlap and refusal is not None:
+            raise ValueError(refusal)
         batch = self.num_envs * self.steps_per_iteration
         if self.algorithm == "ppo" and batch % self.ppo.num_minibatches != 0:
             raise ValueError(
@@ -465,6 +492,20 @@ class KORRTrainConfig:
                 f"td3.replay_capacity ({self.td3.replay_capacity}) must hold at least one transition per "
                 f"env (num_envs = {self.num_envs})"
             )
+
+    def overlap_refusal(self) -> str | None:
+        """Why `overlap=true` cannot run with the rest of this config, or None if it can."""
+        if self.algorithm != "ppo":
+            return (
+                f"overlap=true steps PPO's rollouts only; --algorithm={self.algorithm} steps every env "
+                "together (pass --overlap=false)"
+            )
+        if min(self.num_workers, self.num_envs) < 2:
+            return (
+                "overlap=true needs num_workers >= 2 and num_envs >= 2 (a group of envs in a worker each), "
+                f"got num_workers={self.num_workers} and num_envs={self.num_envs}"
+            )
+        return None
 
     def check_output_dir(self) -> None:
         """Refuse to start a new run in a non-empty `output_dir` (only the process that writes it checks)."""

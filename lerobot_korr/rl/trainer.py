@@ -63,7 +63,9 @@ from lerobot_korr.rl.update import Optimizers
 logger = logging.getLogger(__name__)
 
 PolicyFactory = Callable[[KORRTrainConfig, Path | None], Any]
-EnvFactory = Callable[[Any, int, int], Any]
+# (env config, num_envs, num_workers) -> vector env; called with `overlap=True` as well when the run
+# overlaps, and then it must return a vector env that steps groups apart (`make_vector_env`'s).
+EnvFactory = Callable[..., Any]
 
 
 def base_beside_save(save_dir: Path) -> str | None:
@@ -92,10 +94,10 @@ def default_make_policy(cfg: KORRTrainConfig, pretrained_dir: Path | None) -> An
     return KORRPolicy(cfg.policy)
 
 
-def default_make_env(env_cfg: Any, num_envs: int, num_workers: int) -> Any:
+def default_make_env(env_cfg: Any, num_envs: int, num_workers: int, overlap: bool = False) -> Any:
     from lerobot_korr.envs import make_vector_env
 
-    return make_vector_env(env_cfg, num_envs=num_envs, num_workers=num_workers)
+    return make_vector_env(env_cfg, num_envs=num_envs, num_workers=num_workers, overlap=overlap)
 
 
 def save_policy_dir(policy: Any, directory: Path, cfg: KORRTrainConfig) -> None:
@@ -310,11 +312,12 @@ class Trainer:
         self.wandb = dist.main_only(lambda: WandBRun(cfg)) if use_wandb else None
 
         with dist.together("building the envs"):
-            self.vec_env = self.make_env(cfg.env, self.num_envs, cfg.num_workers)
+            self.vec_env = self._build_env(cfg.env, self.num_envs, cfg.num_workers)
         self._envs.append(self.vec_env)
         obs = self.algorithm.start(self.vec_env)
         check_env_spaces(self.vec_env, obs, self.policy)
-        self._eval_envs: dict[str, tuple[Any, int]] = {}
+        # key -> (env, its envs, whether it steps its groups apart)
+        self._eval_envs: dict[str, tuple[Any, int, bool]] = {}
 
     def _restore(self, resume: ResumePoint) -> None:
         state, meta = resume.state, resume.meta
@@ -354,9 +357,20 @@ class Trainer:
         self._envs.clear()
         self._release_run_dir()
 
+    def overlaps(self, num_envs: int, num_workers: int) -> bool:
+        """Whether an env of this size steps its groups apart: the run's `overlap`, where it can."""
+        return bool(self.cfg.overlap) and min(num_envs, num_workers) >= 2
+
+    def _build_env(self, env_cfg: Any, num_envs: int, num_workers: int) -> Any:
+        # A factory is asked for overlap only in a run that overlaps, so that one written for the
+        # sequential loop (num_envs, num_workers) keeps working.
+        if self.overlaps(num_envs, num_workers):
+            return self.make_env(env_cfg, num_envs, num_workers, overlap=True)
+        return self.make_env(env_cfg, num_envs, num_workers)
+
     # -- evaluation ---------------------------------------------------------------------------------------
 
-    def _eval_env(self, disturbed: bool) -> tuple[Any, int]:
+    def _eval_env(self, disturbed: bool) -> tuple[Any, int, bool]:
         cfg = self.cfg
         n = self.num_eval_envs
         key = "disturbed" if disturbed else "clean"
@@ -364,13 +378,13 @@ class Trainer:
             # Evaluations run to the full cap: an env that ends hopeless episodes early is not reused.
             early_failure = bool(getattr(cfg.env, "early_failure", False))
             if not disturbed and n == self.num_envs and not early_failure:
-                self._eval_envs[key] = (self.vec_env, n)
+                self._eval_envs[key] = (self.vec_env, n, self.overlaps(n, cfg.num_workers))
             else:
                 env_cfg = replace_env(cfg.env, disturbance=disturbed, early_failure=False)
                 with self.dist.together("building the evaluation envs"):
-                    env = self.make_env(env_cfg, n, min(cfg.num_workers, n))
+                    env = self._build_env(env_cfg, n, min(cfg.num_workers, n))
                 self._envs.append(env)
-                self._eval_envs[key] = (env, n)
+                self._eval_envs[key] = (env, n, self.overlaps(n, min(cfg.num_workers, n)))
         return self._eval_envs[key]
 
     def _max_eval_steps(self) -> int:
@@ -384,11 +398,18 @@ class Trainer:
         # This rank's episodes: seeds eval.seed + first, ..., in a share of the run's n_episodes.
         first, count = self.dist.share(cfg.eval.n_episodes)
         for disturbed in (False, True) if cfg.eval.with_disturbance else (False,):
-            env, n = self._eval_env(disturbed)
+            env, n, overlapped = self._eval_env(disturbed)
             prefix = "eval_disturbed" if disturbed else "eval"
             with self.dist.together(prefix):
                 local = evaluate(
-                    self.policy, env, n, count, cfg.eval.seed + first, self.device, self._max_eval_steps()
+                    self.policy,
+                    env,
+                    n,
+                    count,
+                    cfg.eval.seed + first,
+                    self.device,
+                    self._max_eval_steps(),
+                    overlap=overlapped,
                 )
             stats = EpisodeStats.merged(self.dist.gather(local, prefix))
             if env is self.vec_env and self.algorithm is not None:

@@ -67,8 +67,9 @@ class QuickstartConfig:
     # Overrides of the train config (None keeps the file's value).
     num_envs: int | None = None
     num_workers: int | None = None
-    # Step the two evaluations' envs in two groups apart, one's physics running while the policy decides
-    # for the other (docs/speed.md), where there are 2 env workers and 2 envs at least. Off until a quiet
+    # Step the envs in two groups apart, one's physics running while the policy decides for the other
+    # (docs/speed.md): in the two evaluations where there are 2 env workers and 2 envs at least, and in
+    # the training run where it is PPO's with 2 env workers (its `overlap`). Off until a quiet
     # machine measures it faster: on a loaded 2-core machine it was not
     # (results/bench_train_overlap_2core.txt).
     overlap: bool = False
@@ -126,6 +127,8 @@ def train_config(cfg: QuickstartConfig, base: Path) -> tuple[Any, Path, int]:
     train_cfg.eval.with_disturbance = False
     train_cfg.eval.select_best_by = "clean"
     train_cfg.eval.freq = max(1, math.ceil(train_cfg.num_iterations / cfg.train_evaluations))
+    # The training run overlaps too where its learner and workers allow (PPO with 2 env workers).
+    train_cfg.overlap = cfg.overlap and train_cfg.overlap_refusal() is None
     train_cfg.resume = last_checkpoint(run_dir) is not None
     if not train_cfg.resume and run_dir.is_dir() and any(run_dir.iterdir()):
         raise QuickstartError(

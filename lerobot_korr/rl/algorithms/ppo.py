@@ -50,6 +50,7 @@ class PPOAlgorithm(Algorithm):
             cfg.ppo.gae_lambda,
             self.reward_normalizer,
             truncation_as_done=cfg.ppo.truncation_as_done,
+            overlap=trainer.overlaps(trainer.num_envs, cfg.num_workers),
         )
         obs = self.collector.reset(seed=trainer.reset_seed(0))
         self.buffer = self.new_buffer()

@@ -196,8 +196,9 @@ class TD3Algorithm(Algorithm):
     def build(self) -> None:
         td3, policy = self.cfg.td3, self.policy
         self.state_dim, self.action_dim = int(policy.state_dim), int(policy.action_dim)
+        reads_base = td3.critic_input == "state_base_action"
         self.critic = QEnsemble(
-            self.state_dim + 2 * self.action_dim,
+            self.state_dim + (2 if reads_base else 1) * self.action_dim,
             td3.critic_hidden_size,
             td3.critic_num_layers,
             td3.num_critics,
@@ -332,6 +333,7 @@ class TD3Algorithm(Algorithm):
             if env_steps >= td3.learning_starts
             else 0.0,
             "td3/residual_abs": float(np.mean(residual_sizes)) if residual_sizes else math.nan,
+            "td3/residual_l2": means.get("residual_l2", math.nan),
             "replay/online": len(self.replay),
             "replay/demos": len(self.demos) if self.demos is not None else 0,
         }
@@ -349,6 +351,8 @@ class TD3Algorithm(Algorithm):
     # -- the update ---------------------------------------------------------------------------------------
 
     def _critic_input(self, x: Tensor, a_base: Tensor, a_exe: Tensor) -> Tensor:
+        if self.cfg.td3.critic_input == "state":
+            return torch.cat([x, a_exe], dim=-1)
         return torch.cat([x, a_base, a_exe], dim=-1)
 
     def _update(self, env_steps: int) -> dict[str, float | None]:
@@ -410,6 +414,11 @@ class TD3Algorithm(Algorithm):
                 self.critic.requires_grad_(True)
             loss = actor_loss
             losses["actor_loss"] = float(actor_loss.detach())
+            if td3.residual_l2_weight > 0:
+                # The residual as executed (the base's action subtracted), on the acted dimensions only.
+                residual_l2 = ((acted - a_base) * mask).pow(2).sum(-1).mean()
+                loss = loss + td3.residual_l2_weight * residual_l2
+                losses["residual_l2"] = float(residual_l2.detach())
         if train_dynamics:
             dynamics_loss = policy.dynamics_loss(x, a_exe, info["x_next"], mask=info["dynamics_mask"])
             loss = (
