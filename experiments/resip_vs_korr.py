@@ -53,6 +53,9 @@ class Experiment:
     # episodes), `train_flags` for training only.
     env_flags: list[str] = field(default_factory=list)
     train_flags: list[str] = field(default_factory=list)
+    # report: read the prediction-error and residual-size records under `results` instead of running
+    # their rollouts again (minutes each on 2 cores; they change only when a variant's last checkpoint does).
+    reuse_rollout_records: bool = False
 
 
 def shown(path: Path) -> str:
@@ -648,10 +651,14 @@ def _pair(values: list[float] | None, fmt: str) -> str:
 def prediction_error(exp: Experiment, variants: list[str]) -> dict[str, Any] | None:
     """Fig. 4b: the dynamics model of each variant's last checkpoint, the one trained longest (a best
     picked on success may be the untrained iteration 0), on held-out rollouts of the first of them."""
-    with_dynamics = [v for v in variants if v != "resip" and final_policy(exp, v).exists()]
+    with_dynamics = [
+        v for v in variants if "--policy.dynamics=none" not in VARIANTS[v] and final_policy(exp, v).exists()
+    ]
     if not with_dynamics:
         return None
     out = exp.results / "prediction_error.json"
+    if exp.reuse_rollout_records:
+        return json.loads(out.read_text()) if out.exists() else None
     _run(
         [
             str(BIN / "lerobot-korr-prediction-error"),
@@ -677,6 +684,8 @@ def residual_sizes(exp: Experiment, variants: list[str]) -> dict[str, Any] | Non
     if not policies:
         return None
     out = exp.results / "residual_size.json"
+    if exp.reuse_rollout_records:
+        return json.loads(out.read_text()) if out.exists() else None
     _run(
         [
             sys.executable,
@@ -792,6 +801,12 @@ def main(argv: list[str] | None = None) -> None:
         "--settings",
         help="evaluate: only these settings, comma-separated, of "
         + ", ".join(setting_name(r, d) for r, d in SETTINGS),
+    )
+    parser.add_argument(
+        "--reuse_rollout_records",
+        action="store_true",
+        help="report: read results/.../prediction_error.json and residual_size.json instead of running "
+        "their rollouts again",
     )
     parser.add_argument("--env_flags", type=shlex.split, default=[], help="for every command, one string")
     parser.add_argument("--train_flags", type=shlex.split, default=[], help="for training, one string")

@@ -111,6 +111,17 @@ def test_train_evaluate_report_on_a_tiny_base(tmp_path, monkeypatch):
     for png in ("success_vs_env_steps.png", "prediction_error.png"):
         assert (results / png).read_bytes()[:4] == b"\x89PNG"
 
+    # --reuse_rollout_records reads those two records instead of running their rollouts again.
+    def no_rollouts(command):
+        assert not any("prediction-error" in c or "residual_size" in c for c in command), command
+        _run_in_process(command)
+
+    monkeypatch.setattr(exp_mod, "_run", no_rollouts)
+    exp_mod.main(["report", "--env_steps=40", "--reuse_rollout_records", *common])
+    again = json.loads((results / "summary.json").read_text())
+    assert again["prediction_error"] == summary["prediction_error"]
+    assert again["training"]["korr"]["residual_size_last"] == size
+
     # Exported again (a report run twice), equal saves keep their bytes: safetensors orders its metadata
     # anew on each save, and the committed files would otherwise change with every report.
     exported = {p: p.read_bytes() for p in (tmp_path / "policies").rglob("*") if p.is_file()}
