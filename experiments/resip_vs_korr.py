@@ -130,10 +130,15 @@ TD3_FLAGS = [
 ]
 VARIANTS["resip_td3"] = ["--policy.dynamics=none", *TD3_FLAGS]
 VARIANTS["korr_stable_td3"] = ["--policy.dynamics=koopman", "--policy.koopman_operator=stable", *TD3_FLAGS]
+# resip_det with the env's progress shaping (docs/world.md#reward-shaping): every step also rewards the
+# increase of the threaded assembly's progress, a potential a critic can predict, where resip_det's
+# critic did not predict success (results/ppo_signal/). Weight 1: all the progress is worth one success.
+VARIANTS["resip_det_shaped"] = [*VARIANTS["resip_det"], "--env.reward_shaping=1.0"]
 # The base each variant refines, as `lerobot-korr-eval` runs it: the committed DP base as it samples
 # (DDPM 16, fresh noise), or the same weights with the deterministic sampler of the issue-29 variants.
 BASES = {"base": [], "base_det": BASE_DET_FLAGS}
-BASE_OF = {v: "base_det" for v in ("resip_det", "korr_stable_det", "resip_td3", "korr_stable_td3")}
+ON_BASE_DET = ("resip_det", "korr_stable_det", "resip_td3", "korr_stable_td3", "resip_det_shaped")
+BASE_OF = {v: "base_det" for v in ON_BASE_DET}
 
 
 def base_of(variant: str) -> str:
@@ -151,6 +156,7 @@ LABELS = {
     "korr_stable_det": "KORR (stable A), issue 29 settings",
     "resip_td3": "ResiP-style residual, TD3 with demos",
     "korr_stable_td3": "KORR (stable A), TD3 with demos",
+    "resip_det_shaped": "ResiP, issue 29 settings, progress-shaped reward",
 }
 # (randomness, disturbance): Table 1 is low w/o and w/; Table 2 is the low-trained policies at med.
 SETTINGS = [("low", False), ("low", True), ("med", False), ("med", True)]

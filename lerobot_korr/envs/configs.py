@@ -9,7 +9,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGE, OBS_STATE
 
-from lerobot_korr.envs.furniture_env import ACTION_DIM, AGENT_POS_DIM, OBS_TYPES
+from lerobot_korr.envs.furniture_env import ACTION_DIM, AGENT_POS_DIM, OBS_TYPES, check_reward_shaping
 from lerobot_korr.envs.randomness import LEVELS
 from lerobot_korr.envs.tasks import TASKS
 from lerobot_korr.envs.world import check_render_quality
@@ -33,6 +33,11 @@ class FurnitureEnvConfig(EnvConfig):
     # End an episode as a failure once it can no longer succeed (a needed part out of reach, a tabletop
     # upside down): training rollouts only; evaluations keep the full cap (docs/world.md#early-failure).
     early_failure: bool = False
+    # Add w * (progress' - progress) to every step's reward, the task's threaded-assembly progress in [0, 1]
+    # (a free part's end nearing a socket, then engaged and turned; `Task.progress`): a dense signal for
+    # refinement, summing to w * (last - first progress) over an episode. 0 keeps the sparse reward;
+    # success (`is_success`) and evaluations do not depend on it (docs/world.md#reward-shaping).
+    reward_shaping: float = 0.0
     # "state" (agent_pos + environment_state) or "pixels_state" (adds a camera image).
     obs_type: str = "state"
     render_mode: str = "rgb_array"
@@ -66,6 +71,7 @@ class FurnitureEnvConfig(EnvConfig):
         if self.obs_type not in OBS_TYPES:
             raise ValueError(f"Unknown obs_type {self.obs_type!r}; valid: {', '.join(OBS_TYPES)}")
         check_render_quality(self.render_quality)
+        check_reward_shaping(self.reward_shaping)
         n_state = 7 * len(TASKS[self.task].state_bodies)
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,))
         self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(n_state,))
@@ -95,6 +101,7 @@ class FurnitureEnvConfig(EnvConfig):
             "observation_height": self.observation_height,
             "render_quality": self.render_quality,
             "early_failure": self.early_failure,
+            "reward_shaping": self.reward_shaping,
         }
 
     def create_envs(

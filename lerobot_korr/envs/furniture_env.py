@@ -21,10 +21,15 @@ first completed); success terminates.
 `early_failure=True` (off by default; for training, never for evaluation) also terminates, as a failure,
 an episode that can no longer succeed (`Task.failure_reason`: a part needed for success flung out of
 reach, a tabletop upside down), with `info["early_failure"]` naming why.
+
+`reward_shaping=w` (0 by default) adds w * (progress' - progress) to each step's reward, with
+`Task.progress` (in [0, 1], also `info["progress"]`): a potential whose increase is rewarded, so an
+episode's shaped rewards sum to w * (last - first progress) plus its successes.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -50,6 +55,12 @@ AGENT_POS_DIM = 16
 OBS_TYPES = ("state", "pixels_state")
 
 
+def check_reward_shaping(weight: float) -> float:
+    if not (math.isfinite(weight) and weight >= 0):
+        raise ValueError(f"reward_shaping must be a finite weight >= 0 (0: the sparse reward), got {weight}")
+    return float(weight)
+
+
 class FurnitureEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
@@ -66,8 +77,10 @@ class FurnitureEnv(gym.Env):
         camera: str = "front",
         render_quality: str = "fast",
         early_failure: bool = False,
+        reward_shaping: float = 0.0,
     ):
         check_render_quality(render_quality)
+        self.reward_shaping = check_reward_shaping(reward_shaping)
         if obs_type not in OBS_TYPES:
             raise ValueError(f"Unknown obs_type {obs_type!r}; valid: {', '.join(OBS_TYPES)}")
         if render_mode not in (None, "rgb_array"):
@@ -117,7 +130,10 @@ class FurnitureEnv(gym.Env):
         mujoco.mj_forward(self.world.model, self.world.data)
         self.ik.reset(self.world.data.qpos[self.world.arm_qpos_adr])
         self._steps = 0
-        return self._observation(), {"is_success": False}
+        info: dict[str, Any] = {"is_success": False}
+        if self.reward_shaping:
+            self._progress = info["progress"] = self.furniture_task.progress()
+        return self._observation(), info
 
     def step(self, action: np.ndarray):
         action = np.asarray(action, dtype=np.float64)
@@ -159,7 +175,13 @@ class FurnitureEnv(gym.Env):
         # successor to bootstrap a value from.
         terminated = success or unstable or failed
         truncated = (self._steps >= self.episode_length) and not unstable
-        return self._observation(), self.furniture_task.reward(success), terminated, truncated, info
+        reward = self.furniture_task.reward(success)
+        if self.reward_shaping:
+            # A diverged episode's progress is lost with it (its state was reset above).
+            progress = 0.0 if unstable else self.furniture_task.progress()
+            reward += self.reward_shaping * (progress - self._progress)
+            self._progress = info["progress"] = progress
+        return self._observation(), reward, terminated, truncated, info
 
     def _observation(self) -> dict[str, np.ndarray]:
         pos, rot = self.world.tcp_pose()

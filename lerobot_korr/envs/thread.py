@@ -15,6 +15,7 @@ pointing the way a part comes in from; screwing moves the mating end `travel` al
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import mujoco
@@ -25,6 +26,10 @@ THREAD_TRAVEL = 0.005  # one full turn to screw a part down
 # Thread friction: high enough that pressing down (through the pitch's lever) cannot back-drive the nut
 # below ~250 N, low enough that a gripped twist turns it easily.
 THREAD_FRICTION = 0.2
+# `ScrewThreads.progress`: the distance over which a free part's score falls by e. The committed base's
+# failures stop a leg 30-45 mm from a socket (docs/base_policy.md, "Where it fails"), where this still
+# changes by ~1 % of its range a millimetre.
+PROGRESS_LENGTH = 0.03
 # Both equalities (and the spin's friction) as stiff as MuJoCo allows at this timestep: at the default
 # softness a part's weight pulls the slide down freely, and at impedance 0.99 a 50 N push without a
 # turn still stretched the coupling and the weld by 1.1 mm (a fifth of the travel); at 0.9999 (MuJoCo's
@@ -196,6 +201,25 @@ class ScrewThreads:
         if site in self.floors:
             self.model.geom_contype[self.floors[site]] = 0
         self.engaged[part] = site
+
+    def progress(self, data: mujoco.MjData, assemblies: int = 1, length: float = PROGRESS_LENGTH) -> float:
+        """How far the `assemblies` furthest parts have got, in [0, 1] (their mean): a free part scores
+        0.5 * exp(-d / length), d its mating end's distance to the seat of the nearest free site it fits; an
+        engaged part 0.5 + 0.5 * its screw fraction. The env's `reward_shaping` rewards its increase."""
+        per_part = np.zeros(len(self.parts))
+        for i in range(len(self.parts)):
+            site = int(self.engaged[i])
+            if site >= 0:
+                per_part[i] = 0.5 + 0.5 * min(max(self.screw_fraction(data, site), 0.0), 1.0)
+                continue
+            for j in range(len(self.sites)):
+                if self.welds[i, j] < 0 or j in self.engaged:
+                    continue
+                end, _ = self.end_in_site(data, i, j)
+                # Below the seat counts as at it: a part pushed past it (before it engages) is not further.
+                distance = math.hypot(float(np.linalg.norm(end[:2])), max(float(end[2]), 0.0))
+                per_part[i] = max(per_part[i], 0.5 * math.exp(-distance / length))
+        return float(np.sort(per_part)[::-1][:assemblies].mean())
 
     def screw_fraction(self, data: mujoco.MjData, site: int) -> float:
         """How far the site's nut has turned, 0 (just engaged) to 1 (screwed down).

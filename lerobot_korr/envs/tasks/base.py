@@ -33,6 +33,8 @@ class Task(abc.ABC):
     # grasped: the fingers reach 4 cm past the gripper centre and a tabletop's edge lies 8-11 cm from its
     # centre, so 15 cm only trips on a part flung well out of reach.
     REACH_MARGIN: ClassVar[float] = 0.15
+    # Thread assemblies a success needs, for `progress` (the mean of that many furthest parts).
+    threaded_assemblies: ClassVar[int] = 1
 
     @abc.abstractmethod
     def pieces(self) -> PieceXML: ...
@@ -89,6 +91,12 @@ class Task(abc.ABC):
     def reward(self, success: bool) -> float:
         """Sparse: 1.0 on the step the task completes (tasks of several assemblies reward each)."""
         return 1.0 if success else 0.0
+
+    def progress(self) -> float:
+        """How far the task's threaded assemblies have got, in [0, 1] (`ScrewThreads.progress` over the
+        `threads` the task binds): the potential the env's `reward_shaping` rewards the increase of. Other
+        steps of a task (cornering the tabletop, placing a shade) do not count."""
+        return self.threads.progress(self.world.data, self.threaded_assemblies)
 
     def environment_state(self) -> np.ndarray:
         data = self.world.data

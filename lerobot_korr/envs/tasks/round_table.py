@@ -45,6 +45,7 @@ class RoundTableTask(Task):
     reach_groups = (("tabletop",), ("leg",), ("base",))
     upright_bodies = ("tabletop",)
     LEG, BASE = 0, 1  # mating-part indices in the threads (and assembly indices)
+    threaded_assemblies = 2
 
     def pieces(self):
         return rt.round_table_xml()
