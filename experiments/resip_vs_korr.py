@@ -134,10 +134,22 @@ VARIANTS["korr_stable_td3"] = ["--policy.dynamics=koopman", "--policy.koopman_op
 # increase of the threaded assembly's progress, a potential a critic can predict, where resip_det's
 # critic did not predict success (results/ppo_signal/). Weight 1: all the progress is worth one success.
 VARIANTS["resip_det_shaped"] = [*VARIANTS["resip_det"], "--env.reward_shaping=1.0"]
+# resip_det with the residual's exploration noise at log std -2 (0.0135 of the normalized action held over
+# each chunk, the largest size the deterministic base survives: results/exploration_noise_one_leg_low.md)
+# instead of -3 (0.005): on the fresh policy its three rollouts' policy gradients agreed (cosines 0.21-0.44)
+# where -3's did not (-0.18-0.08; results/ppo_signal/resip_det_fresh_std2_sparse.json, _sparse.json).
+VARIANTS["resip_det_std2"] = [*VARIANTS["resip_det"], "--policy.init_log_std=-2.0"]
 # The base each variant refines, as `lerobot-korr-eval` runs it: the committed DP base as it samples
 # (DDPM 16, fresh noise), or the same weights with the deterministic sampler of the issue-29 variants.
 BASES = {"base": [], "base_det": BASE_DET_FLAGS}
-ON_BASE_DET = ("resip_det", "korr_stable_det", "resip_td3", "korr_stable_td3", "resip_det_shaped")
+ON_BASE_DET = (
+    "resip_det",
+    "korr_stable_det",
+    "resip_td3",
+    "korr_stable_td3",
+    "resip_det_shaped",
+    "resip_det_std2",
+)
 BASE_OF = {v: "base_det" for v in ON_BASE_DET}
 
 
@@ -157,6 +169,7 @@ LABELS = {
     "resip_td3": "ResiP-style residual, TD3 with demos",
     "korr_stable_td3": "KORR (stable A), TD3 with demos",
     "resip_det_shaped": "ResiP, issue 29 settings, progress-shaped reward",
+    "resip_det_std2": "ResiP, issue 29 settings, exploration log std -2",
 }
 # (randomness, disturbance): Table 1 is low w/o and w/; Table 2 is the low-trained policies at med.
 SETTINGS = [("low", False), ("low", True), ("med", False), ("med", True)]
