@@ -11,7 +11,10 @@ seeds of consecutive iterations). On each:
     signal   the first-epoch policy gradient (the gradient of PPO's surrogate at ratio 1, the actor and
              dynamics parameters): the cosine between the rollouts' gradients. Near 0, the update follows
              the sampling noise of one rollout; the ratio of the mean gradient's norm to the spread of
-             the gradients says how many rollouts a direction would take.
+             the gradients says how many rollouts a direction would take. The same with the critic left
+             out (`gradient_cosines_critic_free`: advantages are the rollout's own discounted returns to
+             go): an untrained critic's values are a function of the state too, which two rollouts can
+             agree on without any reward behind it.
     critic   V(x_t) against each episode's eventual success at t = 100, 200, 300 (ROC AUC over the
              episodes still running then), and the explained variance of V against Monte-Carlo returns
              of the rollout's rewards (no bootstrap), the target a critic should learn.
@@ -111,14 +114,25 @@ def critic_diagnostics(
     }
 
 
-def policy_gradient(trainer: Any, buffer: Any) -> np.ndarray:
+def returns_to_go(reward: np.ndarray, done: np.ndarray, gamma: float) -> np.ndarray:
+    """G_t = r_t + gamma * (1 - done_t) * G_{t+1} per env column, 0 after the rollout's last step."""
+    out = np.zeros_like(reward, dtype=np.float64)
+    following = np.zeros(reward.shape[1])
+    for t in range(reward.shape[0] - 1, -1, -1):
+        following = reward[t] + gamma * (1.0 - done[t]) * following
+        out[t] = following
+    return out
+
+
+def policy_gradient(trainer: Any, buffer: Any, advantages: Any = None) -> np.ndarray:
     """The gradient of PPO's surrogate at ratio 1 over the whole rollout, on the actor and dynamics
-    parameters: mean over rows of -A_norm * grad log pi(residual | x, a_base)."""
+    parameters: mean over rows of -A_norm * grad log pi(residual | x, a_base), with the buffer's GAE
+    advantages or the (T, N) `advantages` given."""
     import torch
 
     policy = trainer.policy
     params = list(trainer.opt.actor_params)
-    advantages = buffer.advantages.flatten()
+    advantages = (buffer.advantages if advantages is None else torch.as_tensor(advantages)).flatten().float()
     advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     x = buffer.x.reshape(-1, buffer.state_dim)
     a_base = buffer.a_base.reshape(-1, buffer.action_dim)
@@ -133,6 +147,11 @@ def policy_gradient(trainer: Any, buffer: Any) -> np.ndarray:
     ).numpy()
 
 
+def pairwise_cosines(g: np.ndarray) -> list[float]:
+    unit = g / np.linalg.norm(g, axis=1, keepdims=True).clip(min=1e-12)
+    return [float(unit[i] @ unit[j]) for i in range(len(g)) for j in range(i + 1, len(g))]
+
+
 def ppo_signal(source: Path, rollouts: int, make_env: Any = None) -> dict[str, Any]:
     import torch
     from tqdm import tqdm
@@ -140,7 +159,7 @@ def ppo_signal(source: Path, rollouts: int, make_env: Any = None) -> dict[str, A
     from lerobot_korr.rl.evaluation import git_revision, machine_description
 
     t0 = time.perf_counter()
-    gradients, critics, successes = [], [], []
+    gradients, critic_free, critics, successes = [], [], [], []
     with tempfile.TemporaryDirectory(prefix="ppo_signal_") as tmp:
         trainer = restored_trainer(source, Path(tmp), make_env)
         recorder = SuccessRecorder(trainer.collector.vec_env)
@@ -156,6 +175,8 @@ def ppo_signal(source: Path, rollouts: int, make_env: Any = None) -> dict[str, A
                 gradients.append(policy_gradient(trainer, buffer))
                 success = np.stack(recorder.success)
                 done = buffer.done.numpy().astype(bool)
+                returns = returns_to_go(buffer.reward.numpy(), done.astype(np.float64), cfg.ppo.gamma)
+                critic_free.append(policy_gradient(trainer, buffer, returns))
                 successes.append(int((success & done).sum()))
                 critics.append(
                     critic_diagnostics(
@@ -165,8 +186,7 @@ def ppo_signal(source: Path, rollouts: int, make_env: Any = None) -> dict[str, A
         finally:
             trainer.close()
     g = np.stack(gradients)
-    unit = g / np.linalg.norm(g, axis=1, keepdims=True).clip(min=1e-12)
-    cosines = [float(unit[i] @ unit[j]) for i in range(len(g)) for j in range(i + 1, len(g))]
+    cosines = pairwise_cosines(g)
     mean = g.mean(axis=0)
     spread = float(np.sqrt(((g - mean) ** 2).sum(axis=1).mean())) if len(g) > 1 else float("nan")
     return {
@@ -177,6 +197,7 @@ def ppo_signal(source: Path, rollouts: int, make_env: Any = None) -> dict[str, A
         "rows_per_rollout": cfg.batch_size,
         "successes_per_rollout": successes,
         "gradient_cosines": cosines,
+        "gradient_cosines_critic_free": pairwise_cosines(np.stack(critic_free)),
         "gradient_norms": [float(n) for n in np.linalg.norm(g, axis=1)],
         "mean_gradient_norm_over_spread": float(np.linalg.norm(mean)) / spread
         if spread > 0
@@ -205,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
     record = ppo_signal(args.checkpoint, args.rollouts)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(record, indent=2) + "\n")
-    print(json.dumps({k: record[k] for k in ("gradient_cosines", "successes_per_rollout")}))
+    keys = ("gradient_cosines", "gradient_cosines_critic_free", "successes_per_rollout")
+    print(json.dumps({k: record[k] for k in keys}))
     for k, critic in enumerate(record["critic"]):
         print(
             f"rollout {k}: EV vs MC {critic['explained_variance_mc']:.3f}, "

@@ -45,6 +45,13 @@ def test_critic_diagnostics_on_a_critic_that_knows_the_returns():
     assert flipped["explained_variance_mc"] < 0
 
 
+def test_returns_to_go_stop_at_each_episode_end():
+    reward = np.array([[0.0, 1.0], [1.0, 0.0], [0.0, 0.0], [2.0, 1.0]])
+    done = np.array([[0.0, 1.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    expected = np.array([[0.5, 1.0], [1.0, 0.25], [1.0, 0.5], [2.0, 1.0]])
+    np.testing.assert_allclose(signal.returns_to_go(reward, done, 0.5), expected)
+
+
 def test_the_script_on_two_rollouts_of_a_fresh_run(tmp_path):
     cfg = train_config(tmp_path, make_tiny_base(tmp_path / "base"), env={"episode_length": 6})
     cfg.validate()
@@ -52,6 +59,7 @@ def test_the_script_on_two_rollouts_of_a_fresh_run(tmp_path):
     config_file = tmp_path / "train_config.json"
     cfg.save(config_file)
     record = signal.ppo_signal(config_file, rollouts=3, make_env=make_point_env)
-    assert len(record["gradient_cosines"]) == 3 and all(-1 <= c <= 1 for c in record["gradient_cosines"])
+    for key in ("gradient_cosines", "gradient_cosines_critic_free"):
+        assert len(record[key]) == 3 and all(-1 <= c <= 1 for c in record[key]), key
     assert len(record["critic"]) == 3 and record["rows_per_rollout"] == 32
     json.dumps(record)
