@@ -316,8 +316,7 @@ class Trainer:
         self._envs.append(self.vec_env)
         obs = self.algorithm.start(self.vec_env)
         check_env_spaces(self.vec_env, obs, self.policy)
-        # key -> (env, its envs, whether it steps its groups apart)
-        self._eval_envs: dict[str, tuple[Any, int, bool]] = {}
+        self._eval_envs: dict[str, tuple[Any, int]] = {}
 
     def _restore(self, resume: ResumePoint) -> None:
         state, meta = resume.state, resume.meta
@@ -370,7 +369,7 @@ class Trainer:
 
     # -- evaluation ---------------------------------------------------------------------------------------
 
-    def _eval_env(self, disturbed: bool) -> tuple[Any, int, bool]:
+    def _eval_env(self, disturbed: bool) -> tuple[Any, int]:
         cfg = self.cfg
         n = self.num_eval_envs
         key = "disturbed" if disturbed else "clean"
@@ -378,13 +377,13 @@ class Trainer:
             # Evaluations run to the full cap: an env that ends hopeless episodes early is not reused.
             early_failure = bool(getattr(cfg.env, "early_failure", False))
             if not disturbed and n == self.num_envs and not early_failure:
-                self._eval_envs[key] = (self.vec_env, n, self.overlaps(n, cfg.num_workers))
+                self._eval_envs[key] = (self.vec_env, n)
             else:
                 env_cfg = replace_env(cfg.env, disturbance=disturbed, early_failure=False)
                 with self.dist.together("building the evaluation envs"):
                     env = self._build_env(env_cfg, n, min(cfg.num_workers, n))
                 self._envs.append(env)
-                self._eval_envs[key] = (env, n, self.overlaps(n, min(cfg.num_workers, n)))
+                self._eval_envs[key] = (env, n)
         return self._eval_envs[key]
 
     def _max_eval_steps(self) -> int:
@@ -398,7 +397,7 @@ class Trainer:
         # This rank's episodes: seeds eval.seed + first, ..., in a share of the run's n_episodes.
         first, count = self.dist.share(cfg.eval.n_episodes)
         for disturbed in (False, True) if cfg.eval.with_disturbance else (False,):
-            env, n, overlapped = self._eval_env(disturbed)
+            env, n = self._eval_env(disturbed)
             prefix = "eval_disturbed" if disturbed else "eval"
             with self.dist.together(prefix):
                 local = evaluate(
@@ -409,7 +408,8 @@ class Trainer:
                     cfg.eval.seed + first,
                     self.device,
                     self._max_eval_steps(),
-                    overlap=overlapped,
+                    # Both kinds of eval env were built for it where it can run (`_build_env`).
+                    overlap=self.overlaps(n, cfg.num_workers),
                 )
             stats = EpisodeStats.merged(self.dist.gather(local, prefix))
             if env is self.vec_env and self.algorithm is not None:

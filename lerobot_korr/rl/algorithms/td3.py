@@ -415,8 +415,8 @@ class TD3Algorithm(Algorithm):
             loss = actor_loss
             losses["actor_loss"] = float(actor_loss.detach())
             if td3.residual_l2_weight > 0:
-                # The residual as executed (the base's action subtracted), on the acted dimensions only.
-                residual_l2 = ((acted - a_base) * mask).pow(2).sum(-1).mean()
+                # The residual as executed (the base's action subtracted); the mean is masked already.
+                residual_l2 = (acted - a_base).pow(2).sum(-1).mean()
                 loss = loss + td3.residual_l2_weight * residual_l2
                 losses["residual_l2"] = float(residual_l2.detach())
         if train_dynamics:
