@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import shlex
 import shutil
 import subprocess
@@ -139,6 +140,8 @@ VARIANTS["resip_det_shaped"] = [*VARIANTS["resip_det"], "--env.reward_shaping=1.
 # instead of -3 (0.005): on the fresh policy its three rollouts' policy gradients agreed (cosines 0.21-0.44)
 # where -3's did not (-0.18-0.08; results/ppo_signal/resip_det_fresh_std2_sparse.json, _sparse.json).
 VARIANTS["resip_det_std2"] = [*VARIANTS["resip_det"], "--policy.init_log_std=-2.0"]
+# KORR (stable A) on the same settings: the equal-budget KORR - ResiP comparison of issue 29.
+VARIANTS["korr_stable_det_std2"] = [*VARIANTS["korr_stable_det"], "--policy.init_log_std=-2.0"]
 # The base each variant refines, as `lerobot-korr-eval` runs it: the committed DP base as it samples
 # (DDPM 16, fresh noise), or the same weights with the deterministic sampler of the issue-29 variants.
 BASES = {"base": [], "base_det": BASE_DET_FLAGS}
@@ -149,12 +152,13 @@ ON_BASE_DET = (
     "korr_stable_td3",
     "resip_det_shaped",
     "resip_det_std2",
+    "korr_stable_det_std2",
 )
 BASE_OF = {v: "base_det" for v in ON_BASE_DET}
 
 
 def base_of(variant: str) -> str:
-    return BASE_OF.get(variant, "base")
+    return BASE_OF.get(variant_of(variant), "base")
 
 
 LABELS = {
@@ -170,6 +174,7 @@ LABELS = {
     "korr_stable_td3": "KORR (stable A), TD3 with demos",
     "resip_det_shaped": "ResiP, issue 29 settings, progress-shaped reward",
     "resip_det_std2": "ResiP, issue 29 settings, exploration log std -2",
+    "korr_stable_det_std2": "KORR (stable A), issue 29 settings, exploration log std -2",
 }
 # (randomness, disturbance): Table 1 is low w/o and w/; Table 2 is the low-trained policies at med.
 SETTINGS = [("low", False), ("low", True), ("med", False), ("med", True)]
@@ -241,6 +246,10 @@ def trained_iterations(exp: Experiment, variant: str) -> int:
     return int(last.resolve().name) if last.exists() else 0
 
 
+def training_done(exp: Experiment, variant: str) -> bool:
+    return trained_iterations(exp, variant) >= iterations_for(exp)
+
+
 def _run(command: list[str]) -> None:
     print("+", " ".join(command), flush=True)
     done = subprocess.run(command, cwd=REPO)
@@ -260,7 +269,7 @@ def collect_demos(exp: Experiment, variant: str) -> None:
 
 def train(exp: Experiment, variants: list[str]) -> None:
     for variant in variants:
-        if trained_iterations(exp, variant) >= iterations_for(exp):
+        if training_done(exp, variant):
             print(f"{variant}: done ({trained_iterations(exp, variant)} iterations)")
             continue
         collect_demos(exp, variant)
@@ -274,6 +283,41 @@ def best_policy(exp: Experiment, variant: str) -> Path:
 
 def final_policy(exp: Experiment, variant: str) -> Path:
     return run_dir(exp, variant) / "checkpoints" / f"{iterations_for(exp):06d}" / "pretrained_model"
+
+
+# A mid-run checkpoint evaluated for a short A/B (`evaluate --checkpoint=N`): `<variant>_it<N>`.
+AT_ITERATION = re.compile(r"^(?P<variant>.+)_it(?P<iteration>\d+)$")
+
+
+def checkpoint_name(variant: str, iteration: int) -> str:
+    return f"{variant}_it{iteration}"
+
+
+def variant_of(name: str) -> str:
+    """The variant a policy's name belongs to: `resip`, `resip_final` and `resip_it28` are all resip's."""
+    match = AT_ITERATION.match(name)
+    return match["variant"] if match else name.removesuffix(FINAL)
+
+
+def checkpoint_policy(exp: Experiment, variant: str, iteration: int) -> Path:
+    """Checkpoint `iteration` of `variant`'s policy, kept in <run>/evaluated/<iteration>/pretrained_model:
+    the run rotates its checkpoints away as it goes on, and the evaluation's chunks must stay one policy's.
+    The copy sits as deep as the checkpoint, so the base it names relative to itself is the same folder."""
+    kept = run_dir(exp, variant) / "evaluated" / f"{iteration:06d}" / "pretrained_model"
+    if kept.exists():
+        return kept
+    source = run_dir(exp, variant) / "checkpoints" / f"{iteration:06d}" / "pretrained_model"
+    if not source.exists():
+        have = sorted(p.name for p in (run_dir(exp, variant) / "checkpoints").glob("[0-9]*"))
+        raise SystemExit(
+            f"--checkpoint={iteration}: {shown(source)} does not exist and was not kept as {shown(kept)}; "
+            f"{variant}'s checkpoints: {', '.join(have) or 'none'}"
+        )
+    tmp = kept.with_name(f".tmp-{kept.name}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(source, tmp)
+    tmp.rename(kept)
+    return kept
 
 
 def setting_name(randomness: str, disturbed: bool) -> str:
@@ -318,8 +362,7 @@ def policies_to_evaluate(exp: Experiment, variants: list[str]) -> dict[str, tupl
     for variant in variants:
         found.setdefault(base_of(variant), (exp.base, SETTINGS))
     for variant in variants:
-        done = trained_iterations(exp, variant)
-        if done >= iterations_for(exp) and best_policy(exp, variant).exists():
+        if training_done(exp, variant) and best_policy(exp, variant).exists():
             found[variant + FINAL] = (final_policy(exp, variant), FINAL_SETTINGS)
             if best_is_base(exp, variant):
                 print(
@@ -329,7 +372,7 @@ def policies_to_evaluate(exp: Experiment, variants: list[str]) -> dict[str, tupl
             else:
                 found[variant] = (best_policy(exp, variant), SETTINGS)
         else:
-            total = iterations_for(exp)
+            done, total = trained_iterations(exp, variant), iterations_for(exp)
             print(f"{variant}: {done}/{total} iterations; its policies are evaluated when training ends")
     return found
 
@@ -350,13 +393,21 @@ def check_fingerprint(exp: Experiment, name: str, policy: Path) -> str:
     return now
 
 
-def evaluate(exp: Experiment, variants: list[str], only: list[str] | None = None) -> None:
+def evaluate(
+    exp: Experiment, variants: list[str], only: list[str] | None = None, checkpoint: int | None = None
+) -> None:
     """Each policy in its settings (`only`: those named, e.g. ["low_wo"]). Within a setting the policies
     take turns chunk by chunk, so an interrupted evaluation leaves them paired on the same seeds; a
-    setting's record pools its chunks."""
+    setting's record pools its chunks. With `checkpoint`, the variants' checkpoint of that iteration
+    instead of their best and last (a short A/B while the runs go on), with their bases."""
     from lerobot_korr.rl.evaluation import pooled_record, write_json_record
 
-    found = policies_to_evaluate(exp, variants)
+    if checkpoint is None:
+        found = policies_to_evaluate(exp, variants)
+    else:
+        found = {b: (exp.base, SETTINGS) for b in dict.fromkeys(base_of(v) for v in variants)}
+        for v in variants:
+            found[checkpoint_name(v, checkpoint)] = (checkpoint_policy(exp, v, checkpoint), FINAL_SETTINGS)
     for randomness, disturbed in SETTINGS:
         if only is not None and setting_name(randomness, disturbed) not in only:
             continue
@@ -486,8 +537,8 @@ def export_policy(exp: Experiment, variant: str) -> Path | None:
     loads them). Returns the best's folder."""
     from lerobot_korr.policy.modeling_korr import KORRPolicy
 
-    if not best_policy(exp, variant).exists():
-        return None
+    if not best_policy(exp, variant).exists() or not training_done(exp, variant):
+        return None  # a best found halfway may still change
     sources = {variant: best_policy(exp, variant), variant + FINAL: final_policy(exp, variant)}
     for name, source in sources.items():
         if not source.exists():
@@ -538,8 +589,13 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for name in names:
-        variant = name.removesuffix(FINAL)
-        steps = "0" if name in BASES else f"{summaries[variant]['env_steps']:,}"
+        variant = variant_of(name)
+        if name in BASES:
+            steps = "0"
+        elif match := AT_ITERATION.match(name):
+            steps = f"{int(match['iteration']) * env_steps_per_iteration(summaries[variant]):,}"
+        else:
+            steps = f"{summaries[variant]['env_steps']:,}"
         cells = []
         # A zero-residual best is the base (policies_to_evaluate does not evaluate it): its row is the base's.
         best_is_base = name in summaries and summaries[name].get("best_is_base")
@@ -595,11 +651,7 @@ def paired_comparisons(names: list[str], records: dict) -> list[dict[str, Any]]:
 
     pairs = [(name, "base") for name in names if name != "base"]
     # A variant on the deterministic base against that base too: the refinement's own gain.
-    pairs += [
-        (name, base_of(name.removesuffix(FINAL)))
-        for name in names
-        if base_of(name.removesuffix(FINAL)) not in ("base", name)
-    ]
+    pairs += [(name, base_of(name)) for name in names if base_of(name) not in ("base", name)]
     lasts = [name for name in names if name.endswith(FINAL)]
     pairs += [(later, earlier) for i, later in enumerate(lasts) for earlier in lasts[:i]]
     found = []
@@ -650,10 +702,17 @@ def _paired_table(comparisons: list[dict[str, Any]], summaries: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def env_steps_per_iteration(summary: dict[str, Any]) -> int:
+    """Env steps per iteration of a variant's run, from its training summary."""
+    return summary["env_steps"] // max(summary["iterations"], 1)
+
+
 def _row_label(name: str, summaries: dict) -> str:
-    variant = name.removesuffix(FINAL)
+    variant = variant_of(name)
     if name in BASES:
         return LABELS[name]
+    if match := AT_ITERATION.match(name):
+        return f"{LABELS[variant]}, iteration {match['iteration']}"
     if name != variant:
         return f"{LABELS[variant]}, last (iteration {summaries[variant]['iterations']})"
     best = summaries[variant]["best"]
@@ -698,7 +757,7 @@ def prediction_error(exp: Experiment, variants: list[str]) -> dict[str, Any] | N
 
 def residual_sizes(exp: Experiment, variants: list[str]) -> dict[str, Any] | None:
     """experiments/residual_size.py on the last and the best policy of each trained variant."""
-    done = [v for v in variants if trained_iterations(exp, v) >= iterations_for(exp)]
+    done = [v for v in variants if training_done(exp, v)]
     policies = [p for v in done for p in (final_policy(exp, v), best_policy(exp, v)) if p.exists()]
     if not policies:
         return None
@@ -719,12 +778,31 @@ def residual_sizes(exp: Experiment, variants: list[str]) -> dict[str, Any] | Non
     return json.loads(out.read_text())
 
 
+def evaluated_checkpoints(exp: Experiment, variant: str) -> list[str]:
+    """The names of `variant`'s mid-run checkpoints that `evaluate --checkpoint` recorded, in order."""
+    found = {
+        int(m["iteration"])
+        for p in (exp.results / "eval").glob(f"{variant}_it*.json")
+        if (m := AT_ITERATION.match(p.stem.rsplit("_", 2)[0])) and m["variant"] == variant
+    }
+    return [checkpoint_name(variant, n) for n in sorted(found)]
+
+
 def report(exp: Experiment, variants: list[str]) -> None:
     from lerobot_korr.rl.evaluation import git_revision, machine_description
 
     exp.results.mkdir(parents=True, exist_ok=True)
     bases = list(dict.fromkeys(["base", *(base_of(v) for v in variants)]))
-    names = [*bases, *(name for v in variants for name in (v, v + FINAL))]
+    # A run still going has no best or last evaluated yet: only its evaluated checkpoints are rows.
+    ended = {v for v in variants if training_done(exp, v)}
+    names = [
+        *bases,
+        *(
+            n
+            for v in variants
+            for n in ((v, v + FINAL) if v in ended else ()) + tuple(evaluated_checkpoints(exp, v))
+        ),
+    ]
     records = {
         (name, r, d): json.loads(p.read_text())
         for name in names
@@ -822,6 +900,12 @@ def main(argv: list[str] | None = None) -> None:
         + ", ".join(setting_name(r, d) for r, d in SETTINGS),
     )
     parser.add_argument(
+        "--checkpoint",
+        type=int,
+        help="evaluate: the variants' checkpoint of this iteration (kept under <run>/evaluated/), at low w/o "
+        "and w/ or --settings, beside their bases, instead of their best and last: a short A/B mid-run",
+    )
+    parser.add_argument(
         "--reuse_rollout_records",
         action="store_true",
         help="report: read results/.../prediction_error.json and residual_size.json instead of running "
@@ -838,14 +922,14 @@ def main(argv: list[str] | None = None) -> None:
     valid = [setting_name(r, d) for r, d in SETTINGS]
     if only is not None and sorted(set(only) - set(valid)):
         parser.error(f"unknown settings {sorted(set(only) - set(valid))}; valid: {', '.join(valid)}")
-    skip = ("stage", "variants", "settings")
+    skip = ("stage", "variants", "settings", "checkpoint")
     exp = Experiment(**{k: v for k, v in vars(args).items() if k not in skip})
     if args.stage == "status":
         status(exp, variants)
     if args.stage in ("train", "all"):
         train(exp, variants)
     if args.stage in ("evaluate", "all"):
-        evaluate(exp, variants, only)
+        evaluate(exp, variants, only, args.checkpoint)
     if args.stage in ("report", "all"):
         report(exp, variants)
 

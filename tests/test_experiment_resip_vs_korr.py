@@ -357,3 +357,41 @@ def test_every_variant_is_a_valid_training_config_and_td3_collects_its_demos_fir
     commands.clear()
     exp_mod.train(exp, ["resip"])  # a PPO variant reads no demos
     assert [Path(c[0]).name for c in commands] == ["lerobot-korr-train"]
+
+
+def test_a_mid_run_checkpoint_is_kept_and_evaluated_beside_its_base(tmp_path, monkeypatch):
+    """`evaluate --checkpoint=N` evaluates each variant's checkpoint N (a short A/B while the run goes on)
+    from a copy the run's checkpoint rotation cannot remove, paired with the variant's own base; a missing
+    checkpoint is refused by name."""
+    exp_mod = load_experiment("resip_vs_korr")
+    commands: list[list[str]] = []
+    monkeypatch.setattr(exp_mod, "_run", _fake_eval(commands))
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    base = _policy_folder(tmp_path / "base")
+    checkpoint = runs / "resip_det" / "checkpoints" / "000028" / "pretrained_model"
+    source = _policy_folder(checkpoint, _korr_weights(1))
+    common = [f"--runs={runs}", f"--results={results}", f"--base={base}", "--n_episodes=4", "--chunk=4"]
+    exp_mod.main(["evaluate", "--variants=resip_det", "--checkpoint=28", "--settings=low_wo", *common])
+    kept = runs / "resip_det" / "evaluated" / "000028" / "pretrained_model"
+    assert (kept / "model.safetensors").read_bytes() == (source / "model.safetensors").read_bytes()
+    assert [_flag(c, "--policy.path") for c in commands] == [str(base), str(kept)]
+    assert "--policy.base_initial_noise=zero" in commands[0]  # its base: the deterministic one
+    assert sorted(p.name for p in (results / "eval").glob("*.json")) == [
+        "base_det_low_wo.json",
+        "resip_det_it28_low_wo.json",
+    ]
+
+    # The run goes on and rotates checkpoint 28 away: the kept copy is evaluated again, not refused.
+    shutil.rmtree(runs / "resip_det" / "checkpoints" / "000028")
+    (results / "eval" / "resip_det_it28_low_wo.json").unlink()
+    commands.clear()
+    exp_mod.main(["evaluate", "--variants=resip_det", "--checkpoint=28", "--settings=low_wo", *common])
+    assert commands == []  # its chunk was kept: only pooled again
+    assert (results / "eval" / "resip_det_it28_low_wo.json").exists()
+    assert exp_mod.variant_of("resip_det_it28") == "resip_det"
+    assert exp_mod.base_of("resip_det_it28") == "base_det"
+    exp = exp_mod.Experiment(results=results)
+    assert exp_mod.evaluated_checkpoints(exp, "resip_det") == ["resip_det_it28"]
+    assert exp_mod.evaluated_checkpoints(exp, "resip") == []
+    with pytest.raises(SystemExit, match="--checkpoint=30: .*000030.* does not exist"):
+        exp_mod.main(["evaluate", "--variants=resip_det", "--checkpoint=30", *common])
