@@ -128,6 +128,9 @@ TD3_FLAGS = [
     f"--td3.demo_datasets=[{DEMOS}]",
     # Both variants relabel the same demos with the same base: the second reads the first's result.
     f"--td3.demo_relabel_cache={DEMOS}_relabel_cache",
+    # Checkpoints without the replay (a few MB, not over a hundred): a run spans sessions whose checkouts
+    # keep only what was committed; a resume relabels the demos and refills the online replay.
+    "--td3.checkpoint_replay=false",
 ]
 VARIANTS["resip_td3"] = ["--policy.dynamics=none", *TD3_FLAGS]
 VARIANTS["korr_stable_td3"] = ["--policy.dynamics=koopman", "--policy.koopman_operator=stable", *TD3_FLAGS]

@@ -447,6 +447,32 @@ def test_td3_ctrl_c_and_resume_match_an_uninterrupted_run(tmp_path, base_dir, de
     )
 
 
+def test_td3_checkpoint_without_the_replay_resumes_by_refilling_it(tmp_path, base_dir, demos):
+    td3 = {"demo_datasets": [str(demos)], "checkpoint_replay": False}
+    train(td3_config(tmp_path, base_dir, td3=td3, num_iterations=2, save_freq=1), make_env=make_point_env)
+    run = tmp_path / "run"
+    state, _ = load_training_state(last_checkpoint(run) / "training_state")
+    assert "replay" not in state and "demos" not in state
+    assert {"td3_critic", "td3_critic_target", "td3_actor_target", "td3_optimizers"} <= set(state)
+
+    # Resumed with the replay kept from now on (a field a resume may switch).
+    td3["checkpoint_replay"] = True
+    resumed = td3_config(tmp_path, base_dir, td3=td3, num_iterations=4, save_freq=1, resume=True)
+    assert train(resumed, make_env=make_point_env).iterations == 4
+    rows = metric_rows(run)
+    assert [r["iteration"] for r in rows] == [0, 1, 2, 3, 4]
+    # Uninterrupted, 0.5 x 4 envs = 2 updates follow every step of an iteration (8 steps). After the
+    # resume the replay starts empty: no update until it holds learning_starts = 8 transitions again (a
+    # transition is stored once the step after it is known: after step 3), then 2 a step; the demos are
+    # back.
+    assert rows[2]["td3/updates_this_iteration"] == 16
+    assert rows[3]["td3/updates_this_iteration"] == 2 * 6 and rows[3]["replay/online"] == 32
+    assert rows[3]["replay/demos"] == rows[2]["replay/demos"] > 0
+    assert rows[4]["td3/updates_this_iteration"] == 16
+    state, _ = load_training_state(last_checkpoint(run) / "training_state")
+    assert state["replay"]["total"] == 16 and state["demos"]["rows"]["x"].shape[0] > 0
+
+
 def test_td3_resume_refuses_a_changed_config_naming_the_field(td3_run, tmp_path, base_dir, demos):
     run_parent = td3_run.parent
     for overrides, named in (

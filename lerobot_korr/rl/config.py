@@ -48,6 +48,7 @@ RESUMABLE_FIELDS = (
     "eval.freq",
     "eval.num_envs",
     "td3.demo_relabel_cache",
+    "td3.checkpoint_replay",
     "policy.device",
     "policy.use_amp",
     "policy.push_to_hub",
@@ -253,6 +254,14 @@ class TD3Config:
     # End an episode cut at its cap as terminal (no bootstrap). Off (ResFiT): the target bootstraps from
     # the episode's last observation, with the base's action there taken as the first of a fresh chunk.
     truncation_as_done: bool = False
+    # Whether a checkpoint keeps the online replay and the relabelled demos (True: a resume continues
+    # exactly as the uninterrupted run). False keeps the networks, optimizers and counters only: a few MB
+    # where the replay of 200k transitions takes over a hundred, small enough to commit or copy between
+    # machines. A run resumed from such a checkpoint relabels its demos again from `demo_datasets` (quick
+    # with `demo_relabel_cache`) and refills the online replay with the current policy and exploration,
+    # updating again once it holds `learning_starts` transitions: another run than the uninterrupted one,
+    # by the replay it learns from. It changes what is saved, not the run, so a resume may switch it.
+    checkpoint_replay: bool = True
 
     def __post_init__(self) -> None:
         problems: list[str] = []

@@ -5,7 +5,8 @@ a_exe = a_base + action_scale * tanh(mu(actor_input(x, a_base))), where the acto
 (the imagined Koopman latent z' = A g(x) + B a_base, or [x, a_base] for ResiP's `none`). The base's action
 goes to the actor and to the critics Q_k(x, a_base, a_exe). The learner's own state, in the checkpoint's
 training state and never in the policy's save: the Q ensemble and its target, the target actor (a copy of
-the residual, dynamics included), the three optimizers, the online replay, the demo replay and the counters.
+the residual, dynamics included), the three optimizers, the counters and, unless
+`td3.checkpoint_replay=false`, the online replay and the demo replay.
 
 One iteration is `steps_per_iteration` vector-env steps; after each step, `td3.utd_ratio * num_envs`
 updates (the fraction carried over), each on a batch mixed from the online replay and the demos by
@@ -30,6 +31,7 @@ Collection executes the deterministic refined action plus exploration noise (uni
 from __future__ import annotations
 
 import copy
+import logging
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -55,6 +57,8 @@ from lerobot_korr.rl.rollout import (
     policy_inputs,
 )
 from lerobot_korr.rl.update import dynamics_relative_error_of
+
+logger = logging.getLogger(__name__)
 
 
 def _rows(obs: Mapping[str, Any], rows: np.ndarray) -> dict[str, np.ndarray]:
@@ -235,6 +239,10 @@ class TD3Algorithm(Algorithm):
         self.actor_updates = 0
         # Updates owed to the data collected (`utd_ratio` per transition), the fraction carried over.
         self.update_credit = 0.0
+        # Online transitions the replay must hold before an update: 1, or after a resume from a checkpoint
+        # without the replay (`td3.checkpoint_replay=false`) `learning_starts` again, so that the first
+        # updates do not fit the few transitions collected since.
+        self.min_online = 1
         self.collector: OffPolicyCollector | None = None
 
     def start(self, vec_env: Any) -> Mapping[str, Any]:
@@ -294,7 +302,7 @@ class TD3Algorithm(Algorithm):
             residual_sizes.append(residual_size)
             env_steps += n
             on_step(n)
-            if env_steps < td3.learning_starts or len(self.replay) == 0:
+            if env_steps < td3.learning_starts or len(self.replay) < self.min_online:
                 continue
             self.update_credit += td3.utd_ratio * n
             due = int(self.update_credit)
@@ -470,26 +478,30 @@ class TD3Algorithm(Algorithm):
             "updates": self.updates,
             "actor_updates": self.actor_updates,
             "update_credit": self.update_credit,
+            "min_online": self.min_online,
         }
 
     def _set_counters(self, counters: dict[str, Any]) -> None:
         self.updates = int(counters["updates"])
         self.actor_updates = int(counters["actor_updates"])
         self.update_credit = float(counters["update_credit"])
+        self.min_online = int(counters.get("min_online", 1))
 
     def training_state(self, rank_states: list[dict[str, Any]]) -> dict[str, Any]:
         # The policy's residual is in the save's model.safetensors; everything else the learner owns is here.
-        return {
+        state = {
             "td3_critic": self.critic.state_dict(),
             "td3_critic_target": self.critic_target.state_dict(),
             "td3_actor_target": self.actor_target.state_dict(),
             "td3_optimizers": {name: opt.state_dict() for name, opt in self._optimizers().items()},
             "td3_counters": self._counters(),
-            "replay": self.replay.state_dict(),
+        }
+        if self.cfg.td3.checkpoint_replay:
+            state["replay"] = self.replay.state_dict()
             # The demos as relabelled at the run's start, so a resume neither re-runs the base over them
             # nor depends on the dataset being where it was.
-            "demos": self.demos.state_dict() if self.demos is not None else {},
-        }
+            state["demos"] = self.demos.state_dict() if self.demos is not None else {}
+        return state
 
     def load_training_state(self, state: dict[str, Any]) -> None:
         self.critic.load_state_dict(state["td3_critic"])
@@ -499,6 +511,18 @@ class TD3Algorithm(Algorithm):
         for name, opt in self._optimizers().items():
             opt.load_state_dict(saved[name])
         self._set_counters(state["td3_counters"])
+        if "replay" not in state:
+            # Saved with `td3.checkpoint_replay=false`: the demos are read again by `start`, the online
+            # replay is refilled before the next update.
+            capacity = self.replay.capacity_rows * self.trainer.num_envs
+            self.min_online = max(1, min(self.cfg.td3.learning_starts, capacity))
+            logger.warning(
+                "The checkpoint holds no replay (td3.checkpoint_replay=false): the demos are relabelled "
+                "again and the online replay refilled with the current policy; updates resume once it "
+                "holds %d transitions.",
+                self.min_online,
+            )
+            return
         self.replay.load_state_dict(state["replay"])
         demos = state.get("demos") or {}
         if demos:
