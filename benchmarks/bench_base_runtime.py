@@ -4,10 +4,12 @@ inference), each checked against eager's output, in one run.
 
     python benchmarks/bench_base_runtime.py                  # the committed base, 1 torch thread
     python benchmarks/bench_base_runtime.py --compile-freezing
+    python benchmarks/bench_base_runtime.py --onnxruntime    # also ONNX Runtime (pip install onnxruntime)
 
 One denoising pass (`policy.diffusion.unet`) at batch 16 and 8, medians over `--repeats` calls with the
 runtimes interleaved, so load drift hits all alike. The compile time of each is printed as measured
-(inductor compiles for each new batch size).
+(inductor compiles for each new batch size). "TorchScript trace+freeze" is what
+`--policy.base_runtime=torchscript` runs (`lerobot_korr/policy/base_runtime.py`).
 """
 
 from __future__ import annotations
@@ -31,6 +33,37 @@ def median_ms(fn, repeats: int) -> float:
     return 1000 * times[len(times) // 2]
 
 
+def onnxruntime_runner(unet: torch.nn.Module, example: tuple, threads: int):
+    """The U-Net exported to ONNX (batch dimension free) and run by ONNX Runtime's CPU provider."""
+    import tempfile
+
+    try:
+        import onnxruntime
+    except ImportError as e:
+        raise SystemExit(f"--onnxruntime needs `pip install onnxruntime onnx`: {e}") from e
+    path = Path(tempfile.mkdtemp()) / "unet.onnx"
+    names = ["sample", "timestep", "global_cond"]
+    torch.onnx.export(
+        unet,
+        example,
+        str(path),
+        input_names=names,
+        dynamic_axes={name: {0: "batch"} for name in names},
+        dynamo=False,
+        opset_version=17,
+    )
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+    def run(s: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        feed = dict(zip(names, (s.numpy(), t.numpy(), c.numpy()), strict=True))
+        return torch.from_numpy(session.run(None, feed)[0])
+
+    return run
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -39,11 +72,15 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--compile-freezing", action="store_true", help="inductor's freezing pass as well")
+    parser.add_argument(
+        "--onnxruntime", action="store_true", help="ONNX Runtime's CPU provider on an ONNX export as well"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
     import lerobot_korr  # noqa: F401
     from lerobot_korr.policy.base import FrozenBase
+    from lerobot_korr.policy.base_runtime import trace_frozen
     from lerobot_korr.rl.evaluation import git_revision, machine_description
 
     base = FrozenBase(args.base_path, "cpu")
@@ -64,11 +101,13 @@ def main() -> None:
     compile_s = {}
     with torch.no_grad():
         t0 = time.perf_counter()
-        traced = torch.jit.optimize_for_inference(
-            torch.jit.freeze(torch.jit.trace(unet, inputs(16), check_trace=False))
-        )
+        traced = trace_frozen(unet, inputs(16))
         compile_s["TorchScript trace+freeze"] = time.perf_counter() - t0
         runtimes["TorchScript trace+freeze"] = lambda s, t, c: traced(s, t, c)
+        if args.onnxruntime:
+            t0 = time.perf_counter()
+            runtimes["ONNX Runtime (CPU provider)"] = onnxruntime_runner(unet, inputs(16), args.threads)
+            compile_s["ONNX Runtime (CPU provider)"] = time.perf_counter() - t0
         variants = [("torch.compile (inductor)", False)]
         if args.compile_freezing:
             variants.append(("torch.compile + freezing", True))

@@ -15,7 +15,8 @@ U-Net), env-only and the rollout + PPO update loop in several ways: the old sequ
 base's own sampler (DDPM 16) and torch's default threads, and the overlapped loop (`overlap=True`: two
 env groups step apart while the policy decides for the other, the base's chunks in a background thread)
 with that sampler and with fewer deterministic steps (DDIM 8, DPM-Solver++ 4), one torch thread; also
-the sequential loop with those samplers, to tell the sampler's share from the overlap's. The variants run
+the sequential loop with those samplers, to tell the sampler's share from the overlap's, and the fastest
+of them with the base's U-Net as a TorchScript graph (`--policy.base_runtime=torchscript`). The variants run
 back to back and env-only is measured before and after them (their mean is the reference), so the load
 of a shared machine hits all alike; read the ratios.
 
@@ -270,14 +271,16 @@ def measure_processes(args: argparse.Namespace) -> None:
         args.json.write_text(json.dumps({"cores": cores, "base": base, "runs": results}, indent=2))
 
 
-# name -> (overlapped, KORRConfig base-sampling fields (None: the base's own), torch threads (None: default))
+# name -> (overlapped, KORRConfig base-sampling fields (None: the base's own), torch threads (None: default),
+# KORRConfig.base_runtime)
 LOOPS = {
-    "sequential, own sampler, default threads (old)": (False, None, None),
-    "overlapped, own sampler, 1 thread": (True, None, 1),
-    "sequential, DDIM 8, 1 thread": (False, ("DDIM", 8), 1),
-    "overlapped, DDIM 8, 1 thread": (True, ("DDIM", 8), 1),
-    "sequential, DPMSolver++ 4, 1 thread": (False, ("DPMSolver++", 4), 1),
-    "overlapped, DPMSolver++ 4, 1 thread (new)": (True, ("DPMSolver++", 4), 1),
+    "sequential, own sampler, default threads (old)": (False, None, None, "eager"),
+    "overlapped, own sampler, 1 thread": (True, None, 1, "eager"),
+    "sequential, DDIM 8, 1 thread": (False, ("DDIM", 8), 1, "eager"),
+    "overlapped, DDIM 8, 1 thread": (True, ("DDIM", 8), 1, "eager"),
+    "sequential, DPMSolver++ 4, 1 thread": (False, ("DPMSolver++", 4), 1, "eager"),
+    "overlapped, DPMSolver++ 4, 1 thread": (True, ("DPMSolver++", 4), 1, "eager"),
+    "overlapped, DPMSolver++ 4, 1 thread, TorchScript (new)": (True, ("DPMSolver++", 4), 1, "torchscript"),
 }
 COMMITTED_BASE = Path(__file__).resolve().parents[1] / "policies" / "dp_one_leg_low"
 
@@ -329,10 +332,10 @@ def side_by_side(args: argparse.Namespace) -> None:
                 env_sps: list[float] = []
                 update_s = None
                 results = {}
-                for loop_name, (overlap, sampling, threads) in LOOPS.items():
-                    fields = {}
+                for loop_name, (overlap, sampling, threads, runtime) in LOOPS.items():
+                    fields = {"base_runtime": runtime}
                     if sampling is not None:
-                        fields = dict(base_noise_scheduler=sampling[0], base_num_inference_steps=sampling[1])
+                        fields.update(base_noise_scheduler=sampling[0], base_num_inference_steps=sampling[1])
                     torch.set_num_threads(threads or default_threads)
                     torch.manual_seed(0)
                     policy = KORRPolicy(KORRConfig(device="cpu", base_policy_path=str(base_path), **fields))
@@ -416,10 +419,10 @@ def side_by_side(args: argparse.Namespace) -> None:
             f"  env-only: {base_rows[0]['env_only_sps']:.1f} env steps/s (runs: {env_runs}); PPO update "
             f"{base_rows[0]['update_s_per_iteration']:.2f} s/iteration"
         )
-        print(f"  {'loop':<46} {'rollout/s':>9} {'% env':>6} {'whole loop/s':>12} {'% env':>6}")
+        print(f"  {'loop':<56} {'rollout/s':>9} {'% env':>6} {'whole loop/s':>12} {'% env':>6}")
         for r in base_rows:
             print(
-                f"  {r['loop']:<46} {r['rollout_sps']:9.1f} {100 * r['rollout_fraction_of_env_only']:5.0f}% "
+                f"  {r['loop']:<56} {r['rollout_sps']:9.1f} {100 * r['rollout_fraction_of_env_only']:5.0f}% "
                 f"{r['whole_loop_sps']:12.1f} {100 * r['whole_loop_fraction_of_env_only']:5.0f}%"
             )
     if args.json:

@@ -50,6 +50,8 @@ from lerobot.utils.constants import (
 from safetensors import SafetensorError, safe_open
 from torch import Tensor, nn
 
+from lerobot_korr.policy.base_runtime import use_runtime
+
 # The samplers a diffusion base can run with on its own weights, and those whose step adds no noise (so a
 # fixed starting noise makes the chunk a function of the observation history).
 NOISE_SCHEDULERS = ("DDPM", "DDIM", "DPMSolver++")
@@ -353,11 +355,13 @@ class FrozenBase(nn.Module):
         noise_scheduler: str | None = None,
         initial_noise: str = "random",
         noise_seed: int = 0,
+        runtime: str = "eager",
     ) -> None:
         """`num_inference_steps` and `noise_scheduler` ("DDPM", "DDIM" or "DPMSolver++", see
         `NOISE_SCHEDULERS`) override a diffusion base's sampler on the same weights; `initial_noise="fixed"`
         starts every chunk from one noise tensor drawn with `noise_seed` and "zero" from zeros (both
-        deterministic with DDIM or DPM-Solver++), "random" from fresh noise as LeRobot does."""
+        deterministic with DDIM or DPM-Solver++), "random" from fresh noise as LeRobot does. `runtime` is how
+        the denoiser runs (`base_runtime.BASE_RUNTIME_CHOICES`)."""
         super().__init__()
         directory = Path(directory)
         config = PreTrainedConfig.from_pretrained(directory)
@@ -399,6 +403,8 @@ class FrozenBase(nn.Module):
         policy.eval()
         policy.requires_grad_(False)
         self.policy = policy
+        self.runtime = "eager"
+        self.use_runtime(runtime)
         self.config = config
         self.directory = directory
         self.preprocessor, self.postprocessor = make_pre_post_processors(
@@ -450,6 +456,11 @@ class FrozenBase(nn.Module):
     @property
     def device(self) -> torch.device:
         return self._device_probe.device
+
+    def use_runtime(self, runtime: str) -> None:
+        """Run the denoiser eagerly or as a TorchScript graph of the same weights (`base_runtime.py`)."""
+        use_runtime(self.policy, runtime)
+        self.runtime = runtime
 
     # ------------------------------------------------------------------ features
 

@@ -19,6 +19,7 @@ BASE_NOISE_SCHEDULER_CHOICES = ("DDPM", "DDIM", "DPMSolver++")
 # Samplers whose step adds no noise: with a fixed starting noise the base is deterministic.
 BASE_DETERMINISTIC_SCHEDULERS = ("DDIM", "DPMSolver++")
 BASE_INITIAL_NOISE_CHOICES = ("random", "fixed", "zero")
+BASE_RUNTIME_CHOICES = ("eager", "torchscript")  # policy/base_runtime.py
 EXPLORATION_NOISE_CHOICES = ("step", "chunk")
 CRITIC_INPUT_CHOICES = ("state", "state_base_action")
 RESIDUAL_SQUASH_CHOICES = ("none", "tanh")
@@ -49,6 +50,10 @@ class KORRConfig(PreTrainedConfig):
             DDPM adds fresh noise at every denoising step, so "fixed" and "zero" need DDIM or DPMSolver++.
             Refinement and evaluation read these from the save, so a refined policy runs its base as
             it was trained.
+        base_runtime: "eager" runs the diffusion base's U-Net as PyTorch modules; "torchscript" as a
+            frozen TorchScript graph of the same weights, traced at the first chunk: 1.23x faster a pass on
+            a CPU, outputs within 1e-4 of eager (docs/speed.md). Rounding differs from eager's, so
+            contact-rich episodes diverge as they do across batch sizes; the save records it.
 
     Dynamics (what the residual actor conditions on):
         dynamics: "koopman" (KORR: z' = A g(x) + B a_base), "none" (ResiP: the actor sees [x, a_base]),
@@ -106,6 +111,7 @@ class KORRConfig(PreTrainedConfig):
     base_noise_scheduler: str | None = None
     base_initial_noise: str = "random"
     base_noise_seed: int = 0
+    base_runtime: str = "eager"
 
     # Dynamics.
     dynamics: str = "koopman"
@@ -174,6 +180,7 @@ class KORRConfig(PreTrainedConfig):
         choices = {
             "base_noise_scheduler": (None, *BASE_NOISE_SCHEDULER_CHOICES),
             "base_initial_noise": BASE_INITIAL_NOISE_CHOICES,
+            "base_runtime": BASE_RUNTIME_CHOICES,
             "exploration_noise": EXPLORATION_NOISE_CHOICES,
             "critic_input": CRITIC_INPUT_CHOICES,
             "residual_squash": RESIDUAL_SQUASH_CHOICES,

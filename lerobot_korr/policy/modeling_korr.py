@@ -188,6 +188,7 @@ class KORRPolicy(PreTrainedPolicy):
             noise_scheduler=config.base_noise_scheduler,
             initial_noise=config.base_initial_noise,
             noise_seed=config.base_noise_seed,
+            runtime=config.base_runtime,
         )
         self.frozen_base.check_features(config.input_features, config.output_features)
         # A korr policy's features are its base's (see KORRConfig._save_pretrained).

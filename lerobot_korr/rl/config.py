@@ -50,6 +50,7 @@ RESUMABLE_FIELDS = (
     "td3.demo_relabel_cache",
     "td3.checkpoint_replay",
     "policy.device",
+    "policy.base_runtime",
     "policy.use_amp",
     "policy.push_to_hub",
     "policy.repo_id",

@@ -41,6 +41,9 @@ class PolicyRef:
     base_num_inference_steps: int | None = None
     base_initial_noise: str | None = None
     base_noise_seed: int | None = None
+    # How the base's denoiser runs ("eager" or "torchscript", KORRConfig.base_runtime), for a korr save
+    # as well: the same weights and sampler, another rounding. `None` keeps the checkpoint's own.
+    base_runtime: str | None = None
 
     def base_sampling(self) -> dict[str, Any]:
         return {name: getattr(self, name) for name in BASE_SAMPLING if getattr(self, name) is not None}
@@ -67,9 +70,15 @@ class EvalConfig:
     overlap: bool = False
 
 
-def load_policy(path: str, device: str = "cpu", base_sampling: dict[str, Any] | None = None) -> Any:
+def load_policy(
+    path: str,
+    device: str = "cpu",
+    base_sampling: dict[str, Any] | None = None,
+    base_runtime: str | None = None,
+) -> Any:
     """A `KORRPolicy` for `path`: loaded if it is a korr save, else wrapped around the checkpoint, whose
-    base samples as `base_sampling` (KORRConfig fields) says."""
+    base samples as `base_sampling` (KORRConfig fields) says; its denoiser runs with `base_runtime`
+    (`None`: the checkpoint's own)."""
     from lerobot.configs.policies import PreTrainedConfig
 
     from lerobot_korr.policy.configuration_korr import KORRConfig
@@ -88,6 +97,9 @@ def load_policy(path: str, device: str = "cpu", base_sampling: dict[str, Any] | 
         policy = KORRPolicy.from_pretrained(path)
     else:
         policy = KORRPolicy(KORRConfig(base_policy_path=path, device=device, **(base_sampling or {})))
+    if base_runtime is not None:
+        policy.frozen_base.use_runtime(base_runtime)
+        policy.config.base_runtime = base_runtime
     return policy.to(device).eval()
 
 
@@ -146,7 +158,9 @@ def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
         torch.set_num_threads(cfg.torch_num_threads)
     # The code that runs is the checkout as it is now (a long evaluation may see later commits land).
     revision = git_revision(Path(__file__).parent)
-    policy = load_policy(cfg.policy.path, cfg.policy.device, cfg.policy.base_sampling())
+    policy = load_policy(
+        cfg.policy.path, cfg.policy.device, cfg.policy.base_sampling(), cfg.policy.base_runtime
+    )
     # The diffusion base draws noise from torch's generator: seed it so a record can be re-run exactly.
     torch.manual_seed(cfg.seed)
     t0 = time.perf_counter()
@@ -165,6 +179,7 @@ def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
                 "base_noise_seed",
             )
         },
+        "base_runtime": policy.config.base_runtime,
         "task": cfg.env.task,
         "randomness": cfg.env.randomness,
         "disturbance": cfg.env.disturbance,
