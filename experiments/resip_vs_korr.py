@@ -108,6 +108,7 @@ VARIANTS["korr_stable_det"] = ["--policy.dynamics=koopman", "--policy.koopman_op
 # det_chunk_arm: 12/64 against the base's 7/64 on the same seeds; 0.037 took it to 2/64, so ResFiT's 0.05
 # would leave the critic no wins to learn from).
 DEMOS = "runs/resip_vs_korr/demos/one_leg_low300"
+DEMO_RELABEL_CACHE = "runs/resip_vs_korr/demo_relabel_cache"
 DEMO_COMMAND = [
     "lerobot-korr-collect",
     "--task=one_leg",
@@ -126,8 +127,10 @@ TD3_FLAGS = [
     "--td3.exploration_std_start=0.0135",
     "--td3.exploration_std_end=0.0135",
     f"--td3.demo_datasets=[{DEMOS}]",
-    # Both variants relabel the same demos with the same base: the second reads the first's result.
-    f"--td3.demo_relabel_cache={DEMOS}_relabel_cache",
+    # Both variants relabel the same demos with the same base: the second reads the first's result. The
+    # cache is committed (3.6 MB an entry, keyed on the demo frames, which differ between CPU types), so a
+    # later session on a machine of the same kind skips the 35 minutes of relabelling.
+    f"--td3.demo_relabel_cache={DEMO_RELABEL_CACHE}",
     # Checkpoints without the replay (a few MB, not over a hundred): a run spans sessions whose checkouts
     # keep only what was committed; a resume relabels the demos and refills the online replay.
     "--td3.checkpoint_replay=false",

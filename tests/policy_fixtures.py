@@ -189,3 +189,23 @@ def make_synthetic_dataset(
 
 def read_json(path: Path) -> dict:
     return json.loads(Path(path).read_text())
+
+
+def chunks_from_threads(base, inputs: dict, threads: int = 2, calls: int = 3) -> list[list[torch.Tensor]]:
+    """`calls` chunks from each of `threads` threads predicting at once, each on a sampler of its own
+    (`FrozenBase.thread_sampler`) over the base's shared weights."""
+    import threading
+
+    samplers = [base.thread_sampler() for _ in range(threads)]
+    outputs: list = [None] * threads
+
+    def run(i: int) -> None:
+        with torch.no_grad():
+            outputs[i] = [base.predict_chunk(inputs, sampler=samplers[i]) for _ in range(calls)]
+
+    workers = [threading.Thread(target=run, args=(i,)) for i in range(threads)]
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join()
+    return outputs

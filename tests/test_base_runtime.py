@@ -3,11 +3,9 @@ at any batch size and from several threads, the policy's save untouched, and ref
 
 from __future__ import annotations
 
-import threading
-
 import pytest
 import torch
-from policy_fixtures import make_act_base, make_diffusion_base, random_observation
+from policy_fixtures import chunks_from_threads, make_act_base, make_diffusion_base, random_observation
 
 from lerobot_korr.policy.base import FrozenBase
 from lerobot_korr.policy.base_runtime import GRAPH_TOLERANCE, GraphForward
@@ -49,18 +47,7 @@ def test_graph_is_traced_once_for_threads_that_sample_together(base_dir):
     base = FrozenBase(base_dir, "cpu", 4, "DPMSolver++", initial_noise="fixed", runtime="torchscript")
     normalized = base.normalize(random_observation(4, seed=3))
     inputs = {k: normalized[k].unsqueeze(1).expand(-1, 2, -1) for k in base.input_keys}
-    samplers = [base.thread_sampler() for _ in range(2)]
-    outputs: list = [None, None]
-
-    def run(i: int) -> None:
-        with torch.no_grad():
-            outputs[i] = [base.predict_chunk(inputs, sampler=samplers[i]) for _ in range(3)]
-
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
+    outputs = chunks_from_threads(base, inputs)
     assert len(base.policy.diffusion.unet.forward._graphs) == 1
     alone = base.predict_chunk(inputs)
     for chunks in outputs:

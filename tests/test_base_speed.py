@@ -10,14 +10,13 @@ here), so on it no two loops that batch differently can be compared; the point m
 
 from __future__ import annotations
 
-import threading
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from policy_fixtures import make_diffusion_base, random_observation
+from policy_fixtures import chunks_from_threads, make_diffusion_base, random_observation
 from rl_fixtures import (
     ACTION_DIM,
     ENV_DIM,
@@ -260,17 +259,7 @@ def test_thread_samplers_predict_concurrently_as_alone(base_dir):
     shared = samplers[0].diffusion.unet.parameters().__next__()
     assert shared.data_ptr() == next(base.policy.diffusion.unet.parameters()).data_ptr()
     assert samplers[0].diffusion.noise_scheduler is not base.policy.diffusion.noise_scheduler
-    outputs: list = [None, None]
-
-    def run(i: int) -> None:
-        with torch.no_grad():
-            outputs[i] = [base.predict_chunk(inputs, sampler=samplers[i]) for _ in range(3)]
-
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
+    outputs = chunks_from_threads(base, inputs)
     for chunks in outputs:
         for chunk in chunks:
             assert torch.equal(chunk, alone)
