@@ -146,7 +146,8 @@ VARIANTS["resip_det_shaped"] = [*VARIANTS["resip_det"], "--env.reward_shaping=1.
 # instead of -3 (0.005): on the fresh policy its three rollouts' policy gradients agreed (cosines 0.21-0.44)
 # where -3's did not (-0.18-0.08; results/ppo_signal/resip_det_fresh_std2_sparse.json, _sparse.json).
 VARIANTS["resip_det_std2"] = [*VARIANTS["resip_det"], "--policy.init_log_std=-2.0"]
-# KORR (stable A) on the same settings: the equal-budget KORR - ResiP comparison of issue 29.
+# KORR (stable A) at log std -2, beside resip_det_std2 (not trained: at -2 ResiP showed no lift by 300k env
+# steps; the equal-budget KORR - ResiP comparison of issue 29 is korr_stable_det against resip_det).
 VARIANTS["korr_stable_det_std2"] = [*VARIANTS["korr_stable_det"], "--policy.init_log_std=-2.0"]
 # The base each variant refines, as `lerobot-korr-eval` runs it: the committed DP base as it samples
 # (DDPM 16, fresh noise), or the same weights with the deterministic sampler of the issue-29 variants.
@@ -799,16 +800,12 @@ def report(exp: Experiment, variants: list[str]) -> None:
 
     exp.results.mkdir(parents=True, exist_ok=True)
     bases = list(dict.fromkeys(["base", *(base_of(v) for v in variants)]))
-    # A run still going has no best or last evaluated yet: only its evaluated checkpoints are rows.
-    ended = {v for v in variants if training_done(exp, v)}
-    names = [
-        *bases,
-        *(
-            n
-            for v in variants
-            for n in ((v, v + FINAL) if v in ended else ()) + tuple(evaluated_checkpoints(exp, v))
-        ),
-    ]
+    names = list(bases)
+    for v in variants:
+        # A run still going has no best or last evaluated yet: only its evaluated checkpoints are rows.
+        if training_done(exp, v):
+            names += [v, v + FINAL]
+        names += evaluated_checkpoints(exp, v)
     records = {
         (name, r, d): json.loads(p.read_text())
         for name in names

@@ -1,12 +1,11 @@
 """How the frozen base's denoiser runs: eager PyTorch, or a TorchScript graph of the same weights.
 
-A diffusion base spends its inference in the U-Net, called `num_inference_steps` times per chunk; at the
-batches a rollout asks for (8 or 16 sub-envs) eager PyTorch's per-module dispatch is a fifth of that time
-on a CPU. A graph traced once, frozen (weights folded in) and optimized for inference removes most of it:
-1.23x on the committed base's pass at batch 16 and 8, outputs within 3e-6 of eager
-(`results/bench_base_runtime_2core_quiet.txt`). The alternatives measured beside it lost:
-`torch.compile` (inductor) 1.04-1.08x after 97 s of compiling, and ONNX Runtime (1.32, CPU) faster at
-batch 1 but slower than eager at 16 (`docs/speed.md`).
+A diffusion base spends its inference in the U-Net, called `num_inference_steps` times per chunk. A graph
+traced once, frozen (weights folded in) and optimized for inference runs one pass of the committed base
+1.18-1.23x faster than eager at batch 16 and 8, outputs within 3e-6 of eager
+(`results/bench_base_runtime_2core_quiet.txt`, `_quiet_onnx.txt`); `torch.compile` (inductor) gave
+1.03-1.08x after minutes of compiling, ONNX Runtime 1.32 (CPU) 0.85x and 1.12x. In the whole rollout loop
+the graph gained nothing measurable (`results/bench_train_overlap_2core_torchscript.txt`, docs/speed.md).
 
 TorchScript is in maintenance in PyTorch 2.x (tracing warns that it is deprecated); eager stays the
 default and the graph is a speed option whose outputs `tests/test_base_runtime.py` checks against eager.

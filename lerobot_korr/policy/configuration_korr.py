@@ -51,8 +51,9 @@ class KORRConfig(PreTrainedConfig):
             Refinement and evaluation read these from the save, so a refined policy runs its base as
             it was trained.
         base_runtime: "eager" runs the diffusion base's U-Net as PyTorch modules; "torchscript" as a
-            frozen TorchScript graph of the same weights, traced at the first chunk: 1.23x faster a pass on
-            a CPU, outputs within 1e-4 of eager (docs/speed.md). Rounding differs from eager's, so
+            frozen TorchScript graph of the same weights, traced at the first chunk: 1.2x faster a pass on
+            a CPU, outputs within 1e-4 of eager, but no gain measured in the whole rollout loop
+            (docs/speed.md). Rounding differs from eager's, so
             contact-rich episodes diverge as they do across batch sizes; the save records it.
 
     Dynamics (what the residual actor conditions on):

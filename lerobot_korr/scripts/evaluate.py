@@ -170,15 +170,7 @@ def evaluate_policy(cfg: EvalConfig) -> dict[str, Any]:
     low, high = wilson_interval(n_success, cfg.n_episodes)
     return {
         "policy": cfg.policy.path,
-        "base_sampling": {
-            name: getattr(policy.config, name)
-            for name in (
-                "base_noise_scheduler",
-                "base_num_inference_steps",
-                "base_initial_noise",
-                "base_noise_seed",
-            )
-        },
+        "base_sampling": {name: getattr(policy.config, name) for name in BASE_SAMPLING},
         "base_runtime": policy.config.base_runtime,
         "task": cfg.env.task,
         "randomness": cfg.env.randomness,
