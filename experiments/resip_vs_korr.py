@@ -486,6 +486,7 @@ def training_summary(exp: Experiment, variant: str) -> dict[str, Any]:
         values = [r[key] for r in train_rows if r.get(key) is not None]
         return [values[0], values[-1]] if values else None
 
+    epochs = [r["ppo/epochs"] for r in train_rows if r.get("ppo/epochs") is not None]
     return {
         "iterations": trained_iterations(exp, variant),
         "env_steps": train_rows[-1]["env_steps"] if train_rows else 0,
@@ -496,8 +497,8 @@ def training_summary(exp: Experiment, variant: str) -> dict[str, Any]:
         "eval_curve": evals,
         "best": json.loads(best_info.read_text()) if best_info.exists() else None,
         "max_approx_kl": max(kl) if kl else None,
-        # How many of the `update_epochs` ran before the KL early stop, on average.
-        "mean_ppo_epochs": sum(r["ppo/epochs"] for r in train_rows) / len(train_rows) if train_rows else None,
+        # How many of the `update_epochs` ran before the KL early stop, on average (PPO's runs only).
+        "mean_ppo_epochs": sum(epochs) / len(epochs) if epochs else None,
         "train_success": [
             sum((r.get("train/success_rate") or 0) * r.get("train/episodes", 0) for r in train_rows),
             sum(r.get("train/episodes", 0) for r in train_rows),
@@ -629,10 +630,13 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
     ]
     for name in variants:
         t = summaries[name]
+        if not t["iterations"]:
+            continue  # defined, not trained yet
         best = t["best"]
         won = f"{t['train_success'][0]:.0f} / {t['train_success'][1]}" if t["train_success"] else "—"
         best_cell = f"{best['iteration']}: {100 * best['eval/success_rate']:.1f} %" if best else "—"
         kl = f"{t['max_approx_kl']:.3f}" if t["max_approx_kl"] is not None else "—"
+        epochs = f"{t['mean_ppo_epochs']:.1f}" if t["mean_ppo_epochs"] is not None else "—"
         rss = "—"
         if t["rss_mb_first_last"]:
             trainer = [t["rss_mb_first_last"][0][0], t["rss_mb_first_last"][1][0]]
@@ -644,7 +648,7 @@ def _table(names: list[str], variants: list[str], records: dict, summaries: dict
         size_cell = ", ".join(f"{v:.2f}" for v in size["mean_over_std"].values()) if size else "—"
         lines.append(
             f"| {LABELS[name]} | {t['iterations']} | {t['wall_s'] / 3600:.2f} | {won} | {best_cell} "
-            f"| {t['mean_ppo_epochs']:.1f} | {kl} "
+            f"| {epochs} | {kl} "
             f"| {dynamics} | {relative} | {radius} | {rss} | {size_cell} |"
         )
     return "\n".join(lines) + "\n"

@@ -383,3 +383,45 @@ def metric_rows(run_dir: Path) -> list[dict[str, Any]]:
 
     lines = (Path(run_dir) / "metrics.jsonl").read_text().splitlines()
     return [{k: v for k, v in json.loads(line).items() if k not in MEASURED_KEYS} for line in lines if line]
+
+
+def write_point_demos(root: Path, episodes: int = 3, failed: int = 1, seed: int = 0) -> Path:
+    """Demonstrations in the point env as `lerobot-korr-collect` writes them: an expert that aims at the
+    goal (successful, terminated episodes) and `failed` ones that aim beside it (truncated at the cap)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
+        "observation.environment_state": {"dtype": "float32", "shape": (ENV_DIM,), "names": None},
+        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+    }
+    dataset = LeRobotDataset.create(
+        repo_id="local/point_demos", fps=10, features=features, root=root, use_videos=False
+    )
+    env = PointVecEnv(PointEnvConfig(episode_length=8), 1)
+    for episode in range(episodes + failed):
+        obs, _ = env.reset(seed=seed + episode)
+        done = False
+        while not done:
+            action = np.zeros((1, ACTION_DIM), np.float32)
+            action[0, :3] = obs["environment_state"][0, :3] + (0.3 if episode >= episodes else 0.0)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            done = bool(terminated[0] or truncated[0])
+            dataset.add_frame(
+                {
+                    "observation.state": obs["agent_pos"][0],
+                    "observation.environment_state": obs["environment_state"][0],
+                    "action": action[0],
+                    "next.reward": np.array([reward[0]], np.float32),
+                    "next.done": np.array([done]),
+                    "next.success": np.array([bool(info["is_success"][0])]),
+                    "task": "point",
+                }
+            )
+            obs = next_obs
+        dataset.save_episode()
+    dataset.finalize()
+    return root

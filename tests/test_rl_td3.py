@@ -21,6 +21,7 @@ from rl_fixtures import (
     make_tiny_base,
     metric_rows,
     train_config,
+    write_point_demos,
 )
 
 from lerobot_korr.rl.checkpoint import last_checkpoint, load_training_state, save_training_state
@@ -57,49 +58,6 @@ def td3_config(tmp_path: Path, base_dir: Path, td3: dict | None = None, **overri
     )
     cfg.td3 = TD3Config(**{**small, **(td3 or {})})
     return cfg
-
-
-def write_point_demos(root: Path, episodes: int = 3, failed: int = 1, seed: int = 0) -> Path:
-    """Demonstrations in the point env as `lerobot-korr-collect` writes them: an expert that aims at the
-    goal (successful, terminated episodes) and `failed` ones that aim beside it (truncated at the cap)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from rl_fixtures import ACTION_DIM, ENV_DIM, STATE_DIM
-
-    features = {
-        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
-        "observation.environment_state": {"dtype": "float32", "shape": (ENV_DIM,), "names": None},
-        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
-        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
-        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
-        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
-    }
-    dataset = LeRobotDataset.create(
-        repo_id="local/point_demos", fps=10, features=features, root=root, use_videos=False
-    )
-    env = PointVecEnv(PointEnvConfig(episode_length=8), 1)
-    for episode in range(episodes + failed):
-        obs, _ = env.reset(seed=seed + episode)
-        done = False
-        while not done:
-            action = np.zeros((1, ACTION_DIM), np.float32)
-            action[0, :3] = obs["environment_state"][0, :3] + (0.3 if episode >= episodes else 0.0)
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            done = bool(terminated[0] or truncated[0])
-            dataset.add_frame(
-                {
-                    "observation.state": obs["agent_pos"][0],
-                    "observation.environment_state": obs["environment_state"][0],
-                    "action": action[0],
-                    "next.reward": np.array([reward[0]], np.float32),
-                    "next.done": np.array([done]),
-                    "next.success": np.array([bool(info["is_success"][0])]),
-                    "task": "point",
-                }
-            )
-            obs = next_obs
-        dataset.save_episode()
-    dataset.finalize()
-    return root
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -508,6 +466,31 @@ def test_td3_residual_l2_weight_keeps_the_actor_near_the_base(tmp_path, base_dir
     assert sizes[0.0] > 0 and sizes[1e3] < 0.5 * sizes[0.0], sizes
 
 
+def test_td3_bc_weight_pulls_the_residual_toward_the_demonstrated_actions(tmp_path, base_dir, demos):
+    """The same run with and without TD3+BC's term: with it the refined action on the demo frames ends
+    nearer the demonstrated one."""
+    from lerobot_korr.policy.modeling_korr import KORRPolicy
+    from lerobot_korr.rl.demos import load_demo_replay
+
+    distance = {}
+    for weight in (0.0, 100.0):
+        td3 = {"demo_datasets": [str(demos)], "bc_weight": weight, "lr_actor": 1e-2}
+        # A bound wide enough for the residual to reach the demos' actions (the tiny base is far off).
+        policy = {"action_scale": 1.0}
+        cfg = td3_config(tmp_path / str(weight), base_dir, td3=td3, num_iterations=3, policy=policy)
+        train(cfg, make_env=make_point_env)
+        run = tmp_path / str(weight) / "run"
+        last = metric_rows(run)[-1]
+        assert (last["td3/bc_loss"] is None) == (weight == 0)  # NaN is written as null
+        policy = KORRPolicy.from_pretrained(last_checkpoint(run) / "pretrained_model")
+        replay = load_demo_replay(policy, [str(demos)], None, 1, 0.99, False, seed=0)
+        rows = replay.newest(replay.rows)
+        with torch.no_grad():
+            acted = policy.executed_action(rows["a_base"], policy.residual_mean(rows["x"], rows["a_base"]))
+        distance[weight] = float((acted - rows["a_exe"]).pow(2).sum(-1).mean())
+    assert distance[100.0] < 0.8 * distance[0.0], distance
+
+
 def test_td3_config_is_checked_field_by_field(tmp_path, base_dir):
     with pytest.raises(ValueError, match=r"td3\.n_step must be >= 1"):
         TD3Config(n_step=0)
@@ -520,6 +503,8 @@ def test_td3_config_is_checked_field_by_field(tmp_path, base_dir):
         TD3Config(critic_input="x")
     with pytest.raises(ValueError, match=r"td3\.residual_l2_weight must be >= 0, got -1"):
         TD3Config(residual_l2_weight=-1.0)
+    with pytest.raises(ValueError, match=r"td3\.bc_weight=1\.0 clones the demos' actions: it needs"):
+        TD3Config(bc_weight=1.0)
     cfg = td3_config(tmp_path, base_dir, policy={"residual_squash": "none"})
     with pytest.raises(ValueError, match="needs --policy.residual_squash=tanh"):
         cfg.validate()

@@ -252,6 +252,13 @@ class TD3Config:
     # base where the critic has seen few actions. A Q slope g along r is balanced at r = g / (2 w). ResFiT's
     # action_l2_reg_weight; 0 (its default) leaves the loss plain TD3's.
     residual_l2_weight: float = 0.0
+    # Weight b of a behaviour-cloning term on the batch's demo rows (TD3+BC, Fujimoto & Gu 2021), the
+    # actor's loss -Q + b * mean over demo rows of |a - a_demo|^2, a the refined action at the demo's (x,
+    # a_base): it pulls the residual toward the expert where the demos show it. Without it the critic sees
+    # one action per demo state and cannot tell the expert's from another (measured: TD3's residual at
+    # 269k env steps moved away from the demos' actions, results/residual_bc/resip_td3_it24_score.json).
+    # 0 (ResFiT's choice) leaves the loss plain TD3's; it needs `demo_datasets`.
+    bc_weight: float = 0.0
     # End an episode cut at its cap as terminal (no bootstrap). Off (ResFiT): the target bootstraps from
     # the episode's last observation, with the base's action there taken as the first of a fresh chunk.
     truncation_as_done: bool = False
@@ -298,6 +305,7 @@ class TD3Config:
             "exploration_std_end",
             "target_noise_clip",
             "residual_l2_weight",
+            "bc_weight",
         ):
             if getattr(self, name) < 0:
                 problems.append(f"td3.{name} must be >= 0, got {getattr(self, name)}")
@@ -315,6 +323,11 @@ class TD3Config:
         self.demo_datasets = [str(d) for d in self.demo_datasets]
         if any(not d.strip() for d in self.demo_datasets):
             problems.append(f"td3.demo_datasets must not hold empty names, got {self.demo_datasets!r}")
+        if self.bc_weight > 0 and (not self.demo_datasets or self.online_ratio >= 1.0):
+            problems.append(
+                f"td3.bc_weight={self.bc_weight} clones the demos' actions: it needs td3.demo_datasets and "
+                f"td3.online_ratio < 1 (got {len(self.demo_datasets)} datasets, ratio {self.online_ratio})"
+            )
         if problems:
             raise ValueError("Invalid TD3 config: " + "; ".join(problems))
 

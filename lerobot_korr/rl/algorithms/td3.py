@@ -17,8 +17,9 @@ LeRobot's `OnlineOfflineMixer`:
    and m from the n-step window (`replay.nstep_returns`); the loss is the mean over heads of the squared
    TD error; then a soft update of the target critics;
 2. every `actor_update_interval`-th update after `critic_warmup_updates`: the actor ascends the mean over
-   heads of Q(x, a_base, a_base + action_scale * tanh(mu(x, a_base))), then a soft update of the target
-   actor;
+   heads of Q(x, a_base, a_base + action_scale * tanh(mu(x, a_base))) (less `bc_weight` times the squared
+   distance of that action from the demonstrated one on the batch's demo rows, TD3+BC), then a soft update
+   of the target actor;
 3. every update: the dynamics loss on (x, a_exe, x_next) of the batch (demo rows included), masked where
    x_next is not the state that followed, stepped with the dynamics' own optimizer (with the actor's
    gradient too on actor updates, unless `policy.detach_dynamics_from_rl`).
@@ -342,6 +343,7 @@ class TD3Algorithm(Algorithm):
             else 0.0,
             "td3/residual_abs": float(np.mean(residual_sizes)) if residual_sizes else math.nan,
             "td3/residual_l2": means.get("residual_l2", math.nan),
+            "td3/bc_loss": means.get("bc_loss", math.nan),
             "replay/online": len(self.replay),
             "replay/demos": len(self.demos) if self.demos is not None else 0,
         }
@@ -422,6 +424,12 @@ class TD3Algorithm(Algorithm):
                 self.critic.requires_grad_(True)
             loss = actor_loss
             losses["actor_loss"] = float(actor_loss.detach())
+            if td3.bc_weight > 0 and self.demos is not None:
+                # OnlineOfflineMixer puts its online rows first, max(1, int(batch * ratio)) of them.
+                demo = slice(max(1, int(td3.batch_size * td3.online_ratio)), None)
+                bc = ((acted[demo] - a_exe[demo]) * mask).pow(2).sum(-1).mean()
+                loss = loss + td3.bc_weight * bc
+                losses["bc_loss"] = float(bc.detach())
             if td3.residual_l2_weight > 0:
                 # The residual as executed (the base's action subtracted); the mean is masked already.
                 residual_l2 = (acted - a_base).pow(2).sum(-1).mean()

@@ -1,0 +1,98 @@
+"""experiments/residual_bc.py: a fresh residual fitted to the demo gaps, saved as a loadable korr policy."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from experiment_modules import load_experiment
+from rl_fixtures import make_tiny_base, write_point_demos
+
+
+def test_held_out_episodes_are_whole_episodes():
+    split = load_experiment("residual_bc").split_episodes
+    episode = np.repeat(np.arange(10), 5)
+    held = split(episode, 0.2, seed=3)
+    assert held.sum() == 10  # two episodes of five frames
+    for e in range(10):
+        assert len(set(held[episode == e].tolist())) == 1
+    assert (split(episode, 0.2, seed=3) == held).all()  # seeded
+
+
+def test_fit_closes_the_gap_and_the_save_acts_as_fitted(tmp_path):
+    from lerobot_korr.policy.configuration_korr import KORRConfig
+    from lerobot_korr.policy.modeling_korr import KORRPolicy
+    from lerobot_korr.scripts.evaluate import load_policy
+
+    bc = load_experiment("residual_bc")
+    base = make_tiny_base(tmp_path / "base")
+    start = KORRPolicy(
+        KORRConfig(
+            device="cpu",
+            base_policy_path=str(base),
+            base_noise_scheduler="DDIM",
+            base_initial_noise="zero",
+            dynamics="none",
+            residual_squash="tanh",
+            action_scale=0.5,
+            actor_hidden_size=32,
+            critic_hidden_size=32,
+        )
+    )
+    bc.save(start, tmp_path / "start")
+    demos = write_point_demos(tmp_path / "demos", episodes=4, failed=0)
+    out = tmp_path / "bc" / "pretrained_model"
+    bc.main(
+        [
+            "fit",
+            f"--policy={tmp_path / 'start'}",
+            f"--demos={demos}",
+            "--epochs=60",
+            "--lr=3e-3",
+            "--batch_size=16",
+            "--held_out=0.25",
+            f"--output={out}",
+        ]
+    )
+    record = json.loads((tmp_path / "bc" / "fit.json").read_text())
+    assert record["episodes"] == 4 and record["held_out_frames"] > 0
+    assert record["zero_residual_gap_mse"]["train"] > 0
+    assert record["gap_closed"]["train"] > 0.5
+    assert record["command"].startswith("python experiments/residual_bc.py fit")
+
+    fitted = load_policy(str(out))
+    assert fitted.config.action_scale == 0.5 and fitted.config.residual_squash == "tanh"
+    x = torch.randn(3, fitted.state_dim)
+    a_base = torch.randn(3, fitted.action_dim)
+    assert fitted.residual_mean(x, a_base).abs().sum() > 0  # not the zero-initialized head
+    assert load_policy(str(tmp_path / "start")).residual_mean(x, a_base).abs().sum() == 0
+
+    # The fitted save's residual closes the gap on the demo frames; the zero residual closes none of it.
+    scores = {}
+    for name, policy in (("fitted", out), ("start", tmp_path / "start")):
+        scores[name] = tmp_path / f"{name}_score.json"
+        bc.main(["score", f"--policy={policy}", f"--demos={demos}", f"--output={scores[name]}"])
+    fitted_score = json.loads(scores["fitted"].read_text())
+    start_score = json.loads(scores["start"].read_text())
+    assert fitted_score["gap_closed"] > 0.4 and fitted_score["mean_cosine"] > 0.5
+    assert start_score["gap_closed"] == pytest.approx(0.0) and start_score["mean_abs_residual"] == 0.0
+    assert start_score["mean_abs_gap"] == pytest.approx(fitted_score["mean_abs_gap"])
+
+
+def test_bad_fit_arguments_are_refused(tmp_path):
+    main = load_experiment("residual_bc").main
+    with pytest.raises(SystemExit):
+        main(["fit", "--policy=x", "--demos=y", "--epochs=0", f"--output={tmp_path / 'o'}"])
+    with pytest.raises(SystemExit):
+        main(["fit", "--policy=x", "--demos=y", "--held_out=1.5", f"--output={tmp_path / 'o'}"])
+
+
+def test_chunk_ranges_are_read_from_the_base_records_commands():
+    ranges = load_experiment("residual_bc").chunk_ranges
+    base = {
+        "commands": [
+            "lerobot-korr-eval --policy.path=p --seed=500040 --n_episodes=40 --output=b.json",
+            "lerobot-korr-eval --policy.path=p --seed=500000 --n_episodes=40 --output=a.json",
+        ]
+    }
+    assert ranges(base) == [(500000, 40), (500040, 40)]
