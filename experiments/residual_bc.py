@@ -160,14 +160,13 @@ def score(policy_path: str, demos: str, cache: str | None, seed: int) -> dict:
 
     policy = load_policy(policy_path)
     gaps = demo_gaps(policy, demos, cache, seed)
-    every = torch.ones(len(gaps.x), dtype=torch.bool)
     with torch.no_grad():
         executed = policy.config.action_scale * policy.residual_mean(gaps.x, gaps.a_base)
     cosine = torch.nn.functional.cosine_similarity(executed, gaps.target, dim=-1, eps=1e-12)
     zero = float(gaps.target.pow(2).sum(-1).mean())
     return {
         "frames": int(len(gaps.x)),
-        "gap_closed": 1.0 - gap_mse(policy, gaps, every) / zero,
+        "gap_closed": 1.0 - float((executed - gaps.target).pow(2).sum(-1).mean()) / zero,
         "mean_cosine": float(cosine.mean()),
         "mean_abs_residual": float(executed.abs().sum(-1).mean() / policy.residual.action_mask.sum()),
         "mean_abs_gap": float(gaps.target.abs().sum(-1).mean() / policy.residual.action_mask.sum()),
