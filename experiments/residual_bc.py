@@ -67,12 +67,9 @@ class DemoGaps:
 
 
 def demo_gaps(policy: Any, demos: str, cache: str | None, seed: int) -> DemoGaps:
-    from lerobot_korr.rl.demos import check_dataset_features, demo_transitions, open_dataset, read_columns
+    from lerobot_korr.rl.demos import demo_columns, demo_transitions
 
-    base = policy.frozen_base
-    dataset = open_dataset(demos)
-    check_dataset_features(policy, dataset, demos)
-    columns = read_columns(dataset, [*base.input_keys, "action"], None)
+    columns = demo_columns(policy, demos)
     rows = demo_transitions(policy, columns, truncation_as_done=False, seed=seed, cache_dir=cache)
     x, a_base, a_demo = (rows[k][:, 0].float() for k in ("x", "a_base", "a_exe"))
     last = rows["ended"][:, 0].numpy()
@@ -185,40 +182,91 @@ def save(policy: Any, directory: Path) -> None:
 
 def chunk_ranges(base: dict) -> list[tuple[int, int]]:
     """(first seed, episodes) of each `lerobot-korr-eval` run a pooled record was made of, by first seed."""
-    ranges = []
-    for command in base["commands"]:
-        flags = dict(a.split("=", 1) for a in shlex.split(command) if a.startswith("--") and "=" in a)
-        ranges.append((int(flags["--seed"]), int(flags["--n_episodes"])))
-    return sorted(ranges)
+    return sorted((int(_flags(c)["--seed"]), int(_flags(c)["--n_episodes"])) for c in base["commands"])
+
+
+def _flags(command: str) -> dict[str, str]:
+    return dict(a.split("=", 1) for a in shlex.split(command) if a.startswith("--") and "=" in a)
+
+
+def chunk_command(
+    template: str, start: int, episodes: int, output: Path, policy: str | None = None
+) -> list[str]:
+    """A pooled record's `lerobot-korr-eval` command rerun on `episodes` seeds from `start`, written to
+    `output`; with `policy`, that korr save in place of the record's policy and its sampling flags (a save
+    carries its own). Everything else, the env, the batch layout and the threads, stays as recorded."""
+    words = shlex.split(template)
+    command = [str(BIN / Path(words[0]).name)]
+    for word in words[1:]:
+        key = word.split("=", 1)[0]
+        if key == "--seed":
+            word = f"--seed={start}"
+        elif key == "--n_episodes":
+            word = f"--n_episodes={episodes}"
+        elif key == "--output":
+            word = f"--output={output}"
+        elif policy is not None and key.startswith("--policy."):
+            if key != "--policy.path":
+                continue
+            word = f"--policy.path={policy}"
+        command.append(word)
+    return command
+
+
+def extended_base(base_record: Path, n_episodes: int, output: Path) -> tuple[dict, Path]:
+    """The base's pooled record over `n_episodes` from its first seed. When its own record holds fewer, the
+    record's command runs on the chunks that follow (of its chunk size, beside its chunks, one chunk that
+    exists is kept) and all of them are pooled into `output`/<the record's name>. Returns the record and
+    where it is."""
+    from lerobot_korr.rl.evaluation import policy_fingerprint, pooled_record, write_json_record
+
+    base = json.loads(base_record.read_text())
+    if base["episodes"] >= n_episodes:
+        return base, base_record
+    commands = sorted(base["commands"], key=lambda c: int(_flags(c)["--seed"]))
+    first = Path(_flags(commands[0])["--output"])
+    first_seed, size = chunk_ranges(base)[0]
+    suffix = f"_{first_seed}.json"
+    if not first.name.endswith(suffix):
+        raise ValueError(f"{base_record}: its first chunk {first} is not named <name>{suffix}")
+    recorded = base.get("policy_sha256")
+    now = policy_fingerprint(base["policy"])
+    if recorded is not None and now != recorded:
+        raise ValueError(
+            f"{base['policy']} has changed since {base_record} measured it (sha256 {now[:12]}, recorded "
+            f"{recorded[:12]}): its record cannot be extended with episodes of another policy"
+        )
+    chunks = [Path(_flags(c)["--output"]) for c in commands]
+    last_seed, last_episodes = chunk_ranges(base)[-1]
+    end = first_seed + n_episodes
+    for start in range(last_seed + last_episodes, end, size):
+        out = first.with_name(first.name[: -len(suffix)] + f"_{start}.json")
+        if not out.exists():
+            subprocess.run(chunk_command(commands[0], start, min(size, end - start), out), check=True)
+        chunks.append(out)
+    missing = [str(c) for c in chunks if not c.exists()]
+    if missing:
+        raise FileNotFoundError(f"{base_record}: its chunk records {missing} are missing")
+    pooled = pooled_record([json.loads(c.read_text()) for c in chunks])
+    write_json_record(output / base_record.name, {**pooled, "policy_sha256": now})
+    return pooled, output / base_record.name
 
 
 def evaluate(policy: str, name: str, base_record: Path, n_episodes: int, output: Path) -> dict:
-    """The policy on the seeds of the base record's first chunks that hold `n_episodes`, run as they were (a
-    chunk of the policy's that exists is kept); its pooled record and the paired comparison with the base."""
+    """The policy on the seeds of the base's first chunks that hold `n_episodes`, each run with the base's
+    command for it (a chunk of the policy's that exists is kept); its pooled record and the paired
+    comparison with the base. A base record of fewer episodes is extended first (`extended_base`)."""
     from lerobot_korr.rl.evaluation import paired_comparison, pooled_record, write_json_record
 
-    base = json.loads(base_record.read_text())
+    base, base_path = extended_base(base_record, n_episodes, output)
     mine = []
-    for start, episodes in chunk_ranges(base):
+    for command in sorted(base["commands"], key=lambda c: int(_flags(c)["--seed"])):
         if sum(r["episodes"] for r in mine) >= n_episodes:
             break
+        start, episodes = int(_flags(command)["--seed"]), int(_flags(command)["--n_episodes"])
         out = output / "chunks" / f"{name}_{start}.json"
         if not out.exists():
-            # The base's own command with this policy: the same seeds, batch layout and threads.
-            subprocess.run(
-                [
-                    str(BIN / "lerobot-korr-eval"),
-                    f"--policy.path={policy}",
-                    f"--env.task={base['task']}",
-                    f"--env.randomness={base['randomness']}",
-                    f"--env.disturbance={'true' if base['disturbance'] else 'false'}",
-                    f"--seed={start}",
-                    f"--n_episodes={episodes}",
-                    "--torch_num_threads=1",
-                    f"--output={out}",
-                ],
-                check=True,
-            )
+            subprocess.run(chunk_command(command, start, episodes, out, policy), check=True)
         mine.append(json.loads(out.read_text()))
     pooled = pooled_record(mine)
     write_json_record(output / f"{name}.json", pooled)
@@ -228,7 +276,7 @@ def evaluate(policy: str, name: str, base_record: Path, n_episodes: int, output:
     return {
         "policy": pooled["policy"],
         "policy_success": [pooled["successes"], n],
-        "base": str(base_record),
+        "base": str(base_path),
         "base_success": [int(sum(map(bool, same["episode_success"]))), n],
         "seeds": pooled["seeds"],
         **paired_comparison(pooled, same),

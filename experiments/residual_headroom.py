@@ -129,24 +129,13 @@ def headroom(
 def measure(policy_path: str, demos: str, cache: str | None, seed: int) -> dict:
     import torch
 
-    from lerobot_korr.rl.demos import (
-        check_dataset_features,
-        executed_normalized_action,
-        open_dataset,
-        read_columns,
-        relabel_base_actions,
-    )
+    from lerobot_korr.rl.demos import demo_actions, demo_columns
     from lerobot_korr.scripts.evaluate import load_policy
 
     policy = load_policy(policy_path)
     base = policy.frozen_base
-    dataset = open_dataset(demos)
-    check_dataset_features(policy, dataset, demos)
-    columns = read_columns(dataset, [*base.input_keys, "action"], None)
-    normalized = base.preprocess({k: columns[k] for k in base.input_keys})
-    normalized = {k: normalized[k].float() for k in base.input_keys}
-    a_base = relabel_base_actions(policy, normalized, columns["episode_index"], seed, cache)
-    a_demo = executed_normalized_action(policy, columns["action"])
+    columns = demo_columns(policy, demos)
+    _, a_base, a_demo = demo_actions(policy, columns, seed, cache)
 
     # mm per normalized unit of each position axis: the post-processor is affine per dimension.
     n = policy.action_dim

@@ -137,6 +137,15 @@ TD3_FLAGS = [
 ]
 VARIANTS["resip_td3"] = ["--policy.dynamics=none", *TD3_FLAGS]
 VARIANTS["korr_stable_td3"] = ["--policy.dynamics=koopman", "--policy.koopman_operator=stable", *TD3_FLAGS]
+# resip_td3 with TD3+BC's term on the demo rows (`--td3.bc_weight`): its residual at 269k env steps moved
+# away from the demos' actions (results/residual_bc/resip_td3_it24_score.json). 50 is an estimate, to be
+# A/B'd: the BC gradient 2 * b * gap at the demos' typical gap (~0.01 of the normalized action) matches a
+# Q slope of order one (Q's spread over actions a few exploration sizes, 0.0135, apart).
+VARIANTS["resip_td3_bc"] = [*VARIANTS["resip_td3"], "--td3.bc_weight=50.0"]
+# resip_td3_bc started from the residual fitted to the demos (experiments/residual_bc.py fit: 54/200 against
+# the deterministic base's 39 at low w/o), so the critic learns around a policy that already wins more.
+RESIDUAL_BC = "runs/resip_vs_korr/residual_bc/pretrained_model"
+VARIANTS["resip_td3_from_bc"] = [*VARIANTS["resip_td3_bc"], f"--policy.path={RESIDUAL_BC}"]
 # resip_det with the env's progress shaping (docs/world.md#reward-shaping): every step also rewards the
 # increase of the threaded assembly's progress, a potential a critic can predict, where resip_det's
 # critic did not predict success (results/ppo_signal/). Weight 1: all the progress is worth one success.
@@ -157,6 +166,8 @@ ON_BASE_DET = (
     "korr_stable_det",
     "resip_td3",
     "korr_stable_td3",
+    "resip_td3_bc",
+    "resip_td3_from_bc",
     "resip_det_shaped",
     "resip_det_std2",
     "korr_stable_det_std2",
@@ -179,6 +190,8 @@ LABELS = {
     "korr_stable_det": "KORR (stable A), issue 29 settings",
     "resip_td3": "ResiP-style residual, TD3 with demos",
     "korr_stable_td3": "KORR (stable A), TD3 with demos",
+    "resip_td3_bc": "ResiP-style residual, TD3+BC with demos",
+    "resip_td3_from_bc": "ResiP-style residual fitted to the demos, then TD3+BC",
     "resip_det_shaped": "ResiP, issue 29 settings, progress-shaped reward",
     "resip_det_std2": "ResiP, issue 29 settings, exploration log std -2",
     "korr_stable_det_std2": "KORR (stable A), issue 29 settings, exploration log std -2",

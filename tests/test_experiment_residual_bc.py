@@ -96,3 +96,98 @@ def test_chunk_ranges_are_read_from_the_base_records_commands():
         ]
     }
     assert ranges(base) == [(500000, 40), (500040, 40)]
+
+
+def test_chunk_command_reruns_a_records_command_on_other_seeds():
+    bc = load_experiment("residual_bc")
+    template = (
+        "lerobot-korr-eval --policy.path=base --policy.base_noise_scheduler=DDIM --env.task=one_leg "
+        "--seed=500000 --n_episodes=40 --torch_num_threads=1 --output=chunks/base_500000.json"
+    )
+    same = bc.chunk_command(template, 500200, 16, "chunks/base_500200.json")
+    assert same[0] == str(bc.BIN / "lerobot-korr-eval")
+    assert same[1:] == [
+        "--policy.path=base",
+        "--policy.base_noise_scheduler=DDIM",
+        "--env.task=one_leg",
+        "--seed=500200",
+        "--n_episodes=16",
+        "--torch_num_threads=1",
+        "--output=chunks/base_500200.json",
+    ]
+    # Another policy brings its own sampling: the base's sampling flags are dropped, nothing else.
+    other = bc.chunk_command(template, 500000, 40, "mine.json", policy="refined")
+    assert other[1:] == [
+        "--policy.path=refined",
+        "--env.task=one_leg",
+        "--seed=500000",
+        "--n_episodes=40",
+        "--torch_num_threads=1",
+        "--output=mine.json",
+    ]
+
+
+def _chunk(policy: str, seed: int, outcomes: list[bool], output) -> dict:
+    n = len(outcomes)
+    return {
+        "policy": policy,
+        "task": "one_leg",
+        "randomness": "low",
+        "disturbance": False,
+        "successes": sum(outcomes),
+        "episodes": n,
+        "seeds": [seed, seed + n - 1],
+        "env_steps": 10 * n,
+        "wall_s": 1.0,
+        "command": f"lerobot-korr-eval --policy.path={policy} --seed={seed} --n_episodes={n} "
+        f"--output={output}",
+        "git_revision": "rev",
+        "machine": {"cpu": "x"},
+        "episode_success": outcomes,
+        "episode_length": [10] * n,
+        "episode_return": [float(o) for o in outcomes],
+    }
+
+
+def test_a_short_base_record_is_extended_by_its_own_command(tmp_path, monkeypatch):
+    from lerobot_korr.rl.evaluation import policy_fingerprint, pooled_record
+
+    bc = load_experiment("residual_bc")
+    policy = tmp_path / "base"
+    policy.mkdir()
+    (policy / "config.json").write_text("{}")
+    (policy / "model.safetensors").write_bytes(b"weights")
+    chunks = tmp_path / "chunks"
+    chunks.mkdir()
+    records = []
+    for seed, outcomes in ((10, [True, False]), (12, [False, False])):
+        out = chunks / f"base_low_wo_{seed}.json"
+        records.append(_chunk(str(policy), seed, outcomes, out))
+        out.write_text(json.dumps(records[-1]))
+    record = tmp_path / "base_low_wo.json"
+    record.write_text(json.dumps({**pooled_record(records), "policy_sha256": policy_fingerprint(policy)}))
+
+    ran = []
+
+    def run(command, check):
+        flags = dict(w.split("=", 1) for w in command[1:])
+        seed, n = int(flags["--seed"]), int(flags["--n_episodes"])
+        ran.append((seed, n, flags["--output"]))
+        out = chunks / f"base_low_wo_{seed}.json"
+        out.write_text(json.dumps(_chunk(str(policy), seed, [True] * n, out)))
+
+    monkeypatch.setattr(bc.subprocess, "run", run)
+    output = tmp_path / "comparison"
+    extended, path = bc.extended_base(record, 7, output)
+    # A chunk of the record's size after its own, then a short one up to the seventh episode.
+    assert ran == [(14, 2, str(chunks / "base_low_wo_14.json")), (16, 1, str(chunks / "base_low_wo_16.json"))]
+    assert path == output / "base_low_wo.json" and json.loads(path.read_text())["episodes"] == 7
+    assert extended["episode_success"] == [True, False, False, False, True, True, True]
+    assert extended["seeds"] == [10, 16]
+    # Enough episodes already: the record itself, nothing run.
+    assert bc.extended_base(record, 4, output) == (json.loads(record.read_text()), record)
+    assert len(ran) == 2
+    # A changed base cannot lengthen a record of the old one.
+    (policy / "model.safetensors").write_bytes(b"other weights")
+    with pytest.raises(ValueError, match="has changed since"):
+        bc.extended_base(record, 8, output)

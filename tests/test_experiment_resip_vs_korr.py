@@ -332,7 +332,10 @@ def test_every_variant_is_a_valid_training_config_and_td3_collects_its_demos_fir
     """Each variant's flags parse into the trainer's config on the experiment's config file (a misspelt or
     refused field fails here, not hours into a session), and a TD3 variant's run is preceded by the
     collection of the demonstrations its replay reads."""
+    import sys
+
     import draccus
+    from lerobot.configs import parser
 
     from lerobot_korr.rl.config import KORRTrainConfig
 
@@ -340,8 +343,12 @@ def test_every_variant_is_a_valid_training_config_and_td3_collects_its_demos_fir
     exp = exp_mod.Experiment()
     for variant in exp_mod.VARIANTS:
         args = [a for a in exp_mod.train_command(exp, variant, resume=False)[1:] if "--config_path=" not in a]
-        cfg = draccus.parse(config_class=KORRTrainConfig, config_path=str(exp_mod.CONFIG), args=args)
-        assert cfg.algorithm == ("td3" if variant.endswith("_td3") else "ppo"), variant
+        # As the CLI parses them: a `--policy.path` variant's policy is its save's config, the flags over it.
+        kept = parser.filter_path_args(KORRTrainConfig.__get_path_fields__(), args)
+        cfg = draccus.parse(config_class=KORRTrainConfig, config_path=str(exp_mod.CONFIG), args=kept)
+        monkeypatch.setattr(sys, "argv", ["lerobot-korr-train", *args])
+        cfg.validate()
+        assert cfg.algorithm == ("td3" if "_td3" in variant else "ppo"), variant
         if cfg.algorithm == "td3":
             assert cfg.policy.residual_squash == "tanh" and cfg.td3.demo_datasets == [exp_mod.DEMOS]
 

@@ -336,3 +336,46 @@ def test_resume_after_moving_the_run_and_its_base_together(tmp_path, base_dir):
     other = train_config(tmp_path / "b", tmp_path / "other", num_iterations=3, resume=True)
     with pytest.raises(ValueError, match=r"policy\.base_policy_path"):
         train(other, make_env=make_point_env)
+
+
+def test_policy_path_starts_a_new_run_from_a_saves_weights(tmp_path, base_dir, monkeypatch):
+    # `lerobot-korr-train --policy.path=<korr save>`, as `lerobot-train --policy.path=` fine-tunes a save:
+    # the save's config (CLI flags over it) and its weights, the base found relative to the save.
+    import sys
+
+    from safetensors.torch import load_file
+
+    shutil.copytree(base_dir, tmp_path / "a" / "base")
+    train(train_config(tmp_path / "a", tmp_path / "a" / "base", num_iterations=1), make_env=make_point_env)
+    shutil.move(tmp_path / "a", tmp_path / "moved")
+    save = tmp_path / "moved" / "run" / "checkpoints" / "last" / "pretrained_model"
+    saved = load_file(save / "model.safetensors")
+
+    cfg = train_config(tmp_path / "b", base_dir, num_iterations=1)
+    cfg.policy = None
+    argv = ["lerobot-korr-train", f"--policy.path={save}", "--policy.state_clip=9.0"]
+    monkeypatch.setattr(sys, "argv", argv)
+    started = []
+
+    def make_policy(cfg, pretrained_dir):
+        policy = trainer_mod.default_make_policy(cfg, pretrained_dir)
+        started.append((pretrained_dir, {k: v.clone() for k, v in policy.state_dict().items()}))
+        return policy
+
+    assert train(cfg, make_policy=make_policy, make_env=make_point_env).iterations == 1
+    assert cfg.policy.state_clip == 9.0 and cfg.policy.obs_lift_dim == 16  # the flag over the save's config
+    assert cfg.policy.base_policy_path == str((tmp_path / "moved" / "base").resolve())
+    (pretrained_dir, weights) = started[0]
+    assert Path(pretrained_dir) == save
+    assert all(torch.equal(weights[k], saved[k]) for k in saved)
+    # The run's own saves then refine on from there, and it resumes like any run.
+    resumed = train_config(tmp_path / "b", base_dir, num_iterations=2, resume=True)
+    resumed.policy = None
+    assert train(resumed, make_env=make_point_env).iterations == 2
+    # A base named beside --policy.path is relative to the working directory, as every CLI path is.
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", [*argv, "--policy.base_policy_path=moved/base"])
+    named = train_config(tmp_path / "c", base_dir)
+    named.policy = None
+    named.validate()
+    assert named.policy.base_policy_path == str((tmp_path / "moved" / "base").resolve())

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -381,7 +382,10 @@ class KORRTrainConfig:
 
     # The simulation to train in (`--env.type=furniture --env.task=one_leg --env.randomness=low`).
     env: envs.EnvConfig
-    # The `korr` policy (`--policy.type=korr --policy.base_policy_path=<repo or dir> --policy.dynamics=...`).
+    # The `korr` policy (`--policy.type=korr --policy.base_policy_path=<repo or dir> --policy.dynamics=...`),
+    # or `--policy.path=<korr save>` (a Hub repo or a local folder, as for `lerobot-train`): refinement
+    # starts from that save's weights (a fitted residual, another run's refined policy) and its config, any
+    # `--policy.<field>` given beside it overriding the saved value.
     policy: PreTrainedConfig | None = None
     # The learner: "ppo" (on-policy, ResiP's settings) or "td3" (off-policy, ResFiT's, with demos in its
     # replay; needs `--policy.residual_squash=tanh`). Both train the same `korr` policy and share the
@@ -438,8 +442,35 @@ class KORRTrainConfig:
     # exceed the longest wait for rank 0's file writes (a checkpoint) and the base's loading at start-up.
     distributed_timeout_s: float = 300.0
 
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        """The fields LeRobot's parser lets a `--<field>.path=` load from a save (`--policy.path`)."""
+        return ["policy"]
+
+    def _policy_from_save(self) -> None:
+        # LeRobot's parser removes `--policy.path` (and every `--policy.*` flag) before draccus parses the
+        # rest, so the save and its overrides are read from the command line here, as TrainPipelineConfig
+        # does.
+        from lerobot.configs import parser
+
+        path = parser.get_path_arg("policy")
+        if path is None:
+            return
+        overrides = parser.get_yaml_overrides("policy") + (parser.get_cli_overrides("policy") or [])
+        self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
+        self.policy.pretrained_path = Path(path)
+        # From here on a local base is its absolute folder: one named on the command line is relative to
+        # the working directory, the one the save names is relative to the save.
+        if any(o.startswith("--base_policy_path") for o in overrides):
+            given = Path(str(self.policy.base_policy_path)).expanduser()
+            if given.is_dir():
+                self.policy.base_policy_path = str(given.resolve())
+        elif (moved := base_beside_save(Path(path))) is not None:
+            self.policy.base_policy_path = moved
+
     def validate(self) -> None:
         """Fill derived defaults and check cross-field constraints (called by the trainer, like LeRobot's)."""
+        self._policy_from_save()
         if self.policy is None:
             raise ValueError("A policy is required: pass --policy.type=korr --policy.base_policy_path=...")
         if self.policy.type != "korr":
@@ -561,6 +592,19 @@ class KORRTrainConfig:
     def load(cls, path: Path) -> KORRTrainConfig:
         with draccus.config_type("json"):
             return draccus.parse(cls, str(path), args=[])
+
+
+def base_beside_save(save_dir: Path) -> str | None:
+    """The local base a `korr` save's own config.json points to, relative to the save, when that folder
+    exists; None for a Hub base or one that did not move with the save."""
+    config = save_dir / "config.json"
+    if not config.is_file():
+        return None
+    reference = json.loads(config.read_text()).get("base_policy_path")
+    if not isinstance(reference, str) or not reference.startswith(("./", "../")):
+        return None
+    candidate = (save_dir / reference).resolve()
+    return str(candidate) if candidate.is_dir() else None
 
 
 def env_episode_length(env_cfg: Any) -> int | None:

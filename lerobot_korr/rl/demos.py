@@ -218,6 +218,26 @@ def relabel_base_actions(
     return actions
 
 
+def demo_columns(policy: Any, name: str, max_episodes: int | None = None) -> dict[str, Tensor]:
+    """The columns of demo dataset `name` a policy's replay reads (its base's inputs and the action, see
+    `read_columns`), the dataset checked against the policy's features first."""
+    dataset = open_dataset(name)
+    check_dataset_features(policy, dataset, name)
+    return read_columns(dataset, [*policy.frozen_base.input_keys, "action"], max_episodes)
+
+
+def demo_actions(
+    policy: Any, columns: dict[str, Tensor], seed: int, cache_dir: str | Path | None = None
+) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+    """On every demo frame: the base's normalized inputs, the base's own action there (relabelled, see
+    `relabel_base_actions`) and the demo's action, both actions in the executed normalized units."""
+    base = policy.frozen_base
+    normalized = base.preprocess({k: columns[k] for k in base.input_keys})
+    normalized = {k: normalized[k].float() for k in base.input_keys}
+    a_base = relabel_base_actions(policy, normalized, columns["episode_index"], seed, cache_dir)
+    return normalized, a_base, executed_normalized_action(policy, columns["action"])
+
+
 def demo_transitions(
     policy: Any,
     columns: dict[str, Tensor],
@@ -227,14 +247,10 @@ def demo_transitions(
 ) -> dict[str, Tensor]:
     """The demo transitions (M, 1, ...) of one dataset's columns, as `TransitionReplay.add_rows` takes
     them (see the module docstring for what each holds)."""
-    base = policy.frozen_base
     episode = columns["episode_index"]
     n = episode.shape[0]
-    normalized = base.preprocess({k: columns[k] for k in base.input_keys})
-    normalized = {k: normalized[k].float() for k in base.input_keys}
+    normalized, a_base, a_exe = demo_actions(policy, columns, seed, cache_dir)
     x = policy.normalized_state(normalized).cpu()
-    a_base = relabel_base_actions(policy, normalized, episode, seed, cache_dir)
-    a_exe = executed_normalized_action(policy, columns["action"])
     if "next.reward" in columns:
         reward = columns["next.reward"]
     elif "next.success" in columns:
@@ -294,9 +310,7 @@ def load_demo_replay(
         )
     parts = []
     for i, name in enumerate(datasets):
-        dataset = open_dataset(name)
-        check_dataset_features(policy, dataset, name)
-        columns = read_columns(dataset, [*base.input_keys, "action"], max_episodes)
+        columns = demo_columns(policy, name, max_episodes)
         if columns["episode_index"].numel() == 0:
             raise ValueError(f"demo dataset {name} has no frames")
         part = demo_transitions(policy, columns, truncation_as_done, seed + i, cache_dir)

@@ -41,6 +41,7 @@ from lerobot_korr.rl.config import (
     RESUMABLE_FIELDS,
     TRAIN_CONFIG_NAME,
     KORRTrainConfig,
+    base_beside_save,
     env_episode_length,
     replace_env,
     resume_config_changes,
@@ -66,19 +67,6 @@ PolicyFactory = Callable[[KORRTrainConfig, Path | None], Any]
 # (env config, num_envs, num_workers) -> vector env; called with `overlap=True` as well when the run
 # overlaps, and then it must return a vector env that steps groups apart (`make_vector_env`'s).
 EnvFactory = Callable[..., Any]
-
-
-def base_beside_save(save_dir: Path) -> str | None:
-    """The local base a `korr` save's own config.json points to, relative to the save, when that folder
-    exists; None for a Hub base or one that did not move with the save."""
-    config = save_dir / "config.json"
-    if not config.is_file():
-        return None
-    reference = json.loads(config.read_text()).get("base_policy_path")
-    if not isinstance(reference, str) or not reference.startswith(("./", "../")):
-        return None
-    candidate = (save_dir / reference).resolve()
-    return str(candidate) if candidate.is_dir() else None
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -283,8 +271,9 @@ class Trainer:
         _seed_everything(cfg.seed)
         self.device = dist.device
 
-        # Rank 0 loads a resumed policy; the others build a fresh one and receive its weights below.
-        pretrained_dir = resume.checkpoint / PRETRAINED_DIR if resume else None
+        # Rank 0 loads a resumed policy (or, starting, the `--policy.path` save); the others build a fresh
+        # one and receive its weights below.
+        pretrained_dir = resume.checkpoint / PRETRAINED_DIR if resume else cfg.policy.pretrained_path
         with dist.together("building the policy"):
             self.policy = self.make_policy(cfg, dist.main_only(lambda: pretrained_dir))
         self.policy.eval()

@@ -14,6 +14,9 @@ Examples::
     lerobot-korr-train --config_path=configs/train/korr_one_leg_low.yaml \\
         --policy.base_policy_path=<repo or dir> --output_dir=outputs/run1 --resume=true
 
+    lerobot-korr-train --policy.path=<korr save: repo or dir> --env.type=furniture --env.task=one_leg \\
+        --output_dir=outputs/run2          # a new run from a save's weights and config
+
 The off-policy learner, on the same policy (its actor squashes: a_base + action_scale * tanh(mu)), with
 the demos the base was trained on relabelled with the base's own actions in its replay::
 
