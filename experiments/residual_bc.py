@@ -25,6 +25,7 @@ of the gap the fitted residual closes on frames it did not see. `evaluate` runs 
 seeds and chunks the base's pooled record was made of (40 episodes each from 500000, as `resip_vs_korr.py
 evaluate` runs them), so the episodes pair one to one, and writes the pooled record and the McNemar
 comparison.
+`export` copies a save to a new folder (its base then named relative to that folder).
 `score` measures how far any korr save's residual (a TD3 or PPO checkpoint's) goes toward the expert on the
 demo frames: the share of the gap it closes, negative where it moves away.
 """
@@ -34,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -306,6 +308,9 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--cache", default=None)
     c.add_argument("--seed", type=int, default=1000)
     c.add_argument("--output", type=Path, required=True, help="the JSON record to write")
+    x = sub.add_parser("export", help="the save copied to another folder (policies/refined/...)")
+    x.add_argument("--policy", required=True)
+    x.add_argument("--output", type=Path, required=True, help="the folder to write (must not exist)")
     e = sub.add_parser("evaluate")
     e.add_argument("--policy", required=True)
     e.add_argument("--name", required=True)
@@ -360,6 +365,18 @@ def main(argv: list[str] | None = None) -> int:
         record["wall_s"] = round(time.perf_counter() - t0, 1)
         write_json_record(args.output, record)
         print(json.dumps({k: v for k, v in record.items() if isinstance(v, float | int)}, indent=1))
+    elif args.stage == "export":
+        if args.output.exists():
+            parser.error(f"--output {args.output} exists: export writes a new folder only")
+        from lerobot_korr.scripts.evaluate import load_policy
+
+        # Written beside the target and renamed, so an interrupted export leaves no half folder; the
+        # save names its base relative to the new place.
+        tmp = args.output.with_name(f".tmp-{args.output.name}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        save(load_policy(args.policy), tmp)
+        tmp.rename(args.output)
+        print(f"exported {args.policy} to {args.output}")
     else:
         comparison = evaluate(args.policy, args.name, args.base_record, args.n_episodes, args.output)
         comparison.update(provenance)

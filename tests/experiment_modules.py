@@ -17,3 +17,11 @@ def load_experiment(name: str) -> ModuleType:
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def policy_folder(path: Path, weights: bytes = b"w", config: str = "{}") -> Path:
+    """A stand-in policy folder: what a record's fingerprint reads (config.json, model.safetensors)."""
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "config.json").write_text(config)
+    (path / "model.safetensors").write_bytes(weights)
+    return path

@@ -4,7 +4,7 @@ setting without records says so, and `run` skips the chunks that exist."""
 import json
 
 import pytest
-from experiment_modules import load_experiment
+from experiment_modules import load_experiment, policy_folder
 
 
 def _record(seed: int, n: int, k: int) -> dict:
@@ -49,10 +49,7 @@ def test_chunks_merge_into_one_cell_and_existing_chunks_are_skipped(tmp_path, mo
     monkeypatch.setattr(
         table.subprocess, "run", lambda cmd, cwd: ran.append(cmd) or type("R", (), {"returncode": 0})
     )
-    policy = tmp_path / "policy"
-    policy.mkdir()
-    (policy / "config.json").write_text('{"type": "diffusion"}')
-    (policy / "model.safetensors").write_bytes(b"weights")
+    policy = policy_folder(tmp_path / "policy", b"weights", '{"type": "diffusion"}')
     table.run(str(policy), tmp_path, 24, [("low", False, 72)])
     assert [c[5] for c in ran] == ["--seed=200048"] and ran[0][6] == "--n_episodes=24"
 
@@ -60,10 +57,7 @@ def test_chunks_merge_into_one_cell_and_existing_chunks_are_skipped(tmp_path, mo
 def test_run_refuses_chunks_of_another_policy(tmp_path, monkeypatch):
     """The chunks measure one policy: a changed config or weights stops `run` before anything runs."""
     table = load_experiment("base_table")
-    policy = tmp_path / "policy"
-    policy.mkdir()
-    (policy / "config.json").write_text('{"num_inference_steps": null}')
-    (policy / "model.safetensors").write_bytes(b"weights")
+    policy = policy_folder(tmp_path / "policy", b"weights", '{"num_inference_steps": null}')
     out = tmp_path / "out"
     out.mkdir()
     ran = []

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from experiment_modules import load_experiment
+from experiment_modules import load_experiment, policy_folder
 from rl_fixtures import make_tiny_base, write_point_demos
 
 
@@ -77,6 +77,18 @@ def test_fit_closes_the_gap_and_the_save_acts_as_fitted(tmp_path):
     assert fitted_score["gap_closed"] > 0.4 and fitted_score["mean_cosine"] > 0.5
     assert start_score["gap_closed"] == pytest.approx(0.0) and start_score["mean_abs_residual"] == 0.0
     assert start_score["mean_abs_gap"] == pytest.approx(fitted_score["mean_abs_gap"])
+
+    # Exported elsewhere (policies/refined/...) it names the same base, relative to the new place, and acts
+    # the same; an existing folder is refused, untouched.
+    exported = tmp_path / "elsewhere" / "refined" / "bc"
+    bc.main(["export", f"--policy={out}", f"--output={exported}"])
+    config = json.loads((exported / "config.json").read_text())
+    assert config["base_policy_path"] == "../../../base"
+    assert torch.equal(load_policy(str(exported)).residual_mean(x, a_base), fitted.residual_mean(x, a_base))
+    before = (exported / "model.safetensors").read_bytes()
+    with pytest.raises(SystemExit):
+        bc.main(["export", f"--policy={out}", f"--output={exported}"])
+    assert (exported / "model.safetensors").read_bytes() == before
 
 
 def test_bad_fit_arguments_are_refused(tmp_path):
@@ -153,10 +165,7 @@ def test_a_short_base_record_is_extended_by_its_own_command(tmp_path, monkeypatc
     from lerobot_korr.rl.evaluation import policy_fingerprint, pooled_record
 
     bc = load_experiment("residual_bc")
-    policy = tmp_path / "base"
-    policy.mkdir()
-    (policy / "config.json").write_text("{}")
-    (policy / "model.safetensors").write_bytes(b"weights")
+    policy = policy_folder(tmp_path / "base", b"weights")
     chunks = tmp_path / "chunks"
     chunks.mkdir()
     records = []

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from experiment_modules import load_experiment
+from experiment_modules import load_experiment, policy_folder
 from rl_fixtures import make_tiny_base
 
 REPO = Path(__file__).resolve().parents[1]
@@ -161,10 +161,10 @@ def _korr_weights(last_layer: float) -> bytes:
 
 def test_a_zero_last_actor_layer_is_a_zero_residual(tmp_path):
     exp_mod = load_experiment("resip_vs_korr")
-    assert exp_mod.residual_is_zero(_policy_folder(tmp_path / "zero", _korr_weights(0.0)))
-    assert not exp_mod.residual_is_zero(_policy_folder(tmp_path / "moved", _korr_weights(1e-6)))
+    assert exp_mod.residual_is_zero(policy_folder(tmp_path / "zero", _korr_weights(0.0)))
+    assert not exp_mod.residual_is_zero(policy_folder(tmp_path / "moved", _korr_weights(1e-6)))
     with pytest.raises(ValueError, match="not a korr save"):
-        exp_mod.residual_is_zero(_policy_folder(tmp_path / "other", _empty()))
+        exp_mod.residual_is_zero(policy_folder(tmp_path / "other", _empty()))
 
 
 def _empty() -> bytes:
@@ -172,13 +172,6 @@ def _empty() -> bytes:
     from safetensors.torch import save
 
     return save({"weight": torch.zeros(1)})
-
-
-def _policy_folder(path: Path, weights: bytes = b"w") -> Path:
-    path.mkdir(parents=True, exist_ok=True)
-    (path / "config.json").write_text("{}")
-    (path / "model.safetensors").write_bytes(weights)
-    return path
 
 
 def _flag(command: list[str], name: str) -> str:
@@ -225,8 +218,8 @@ def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, mo
     commands: list[list[str]] = []
     monkeypatch.setattr(exp_mod, "_run", _fake_eval(commands))
     runs, results = tmp_path / "runs", tmp_path / "results"
-    base = _policy_folder(tmp_path / "base")
-    best = _policy_folder(runs / "resip" / "best" / "pretrained_model", _korr_weights(0.5))
+    base = policy_folder(tmp_path / "base")
+    best = policy_folder(runs / "resip" / "best" / "pretrained_model", _korr_weights(0.5))
     (runs / "resip" / "checkpoints" / "000089").mkdir(parents=True)
     (runs / "resip" / "checkpoints" / "last").symlink_to("000089")
     common = [f"--runs={runs}", f"--results={results}", f"--base={base}", "--n_episodes=10", "--chunk=4"]
@@ -243,7 +236,7 @@ def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, mo
     exp_mod.main(["evaluate", "--variants=resip", *common])
     assert commands == []  # 89 of 90 iterations: not evaluated yet
     (runs / "resip" / "checkpoints" / "last").unlink()
-    final = _policy_folder(runs / "resip" / "checkpoints" / "000090" / "pretrained_model")
+    final = policy_folder(runs / "resip" / "checkpoints" / "000090" / "pretrained_model")
     (runs / "resip" / "checkpoints" / "last").symlink_to("000090")
     # Interrupted after the first chunk (its last checkpoint's, low w/o): rerun, the best policy catches up
     # on that chunk, then the two take turns chunk by chunk, setting by setting (the last has no med ones).
@@ -274,7 +267,7 @@ def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, mo
     # A retrained best with a chunk left to do is refused: its chunks would pool with the old one's.
     (results / "eval" / "resip_low_wo.json").unlink()
     (results / "eval" / "chunks" / "resip_low_wo_500008.json").unlink()
-    _policy_folder(best, weights=_korr_weights(0.25))
+    policy_folder(best, weights=_korr_weights(0.25))
     with pytest.raises(SystemExit, match="not the policy whose chunks"):
         exp_mod.main(["evaluate", "--variants=resip", *common])
     with pytest.raises(SystemExit):
@@ -282,7 +275,7 @@ def test_evaluate_in_chunks_pools_them_and_refuses_a_changed_policy(tmp_path, mo
 
     # A best with a zero residual (iteration 0) is the base: only the last checkpoint is evaluated.
     shutil.rmtree(results)
-    _policy_folder(best, weights=_korr_weights(0.0))
+    policy_folder(best, weights=_korr_weights(0.0))
     commands.clear()
     exp_mod.main(["evaluate", "--variants=resip", *common])
     assert len(commands) == 4 * 3 + 2 * 3 and not any(f"--policy.path={best}" in c for c in commands)
@@ -293,7 +286,7 @@ def test_evaluate_runs_only_the_named_settings(tmp_path, monkeypatch):
     commands: list[list[str]] = []
     monkeypatch.setattr(exp_mod, "_run", _fake_eval(commands))
     results = tmp_path / "results"
-    base = _policy_folder(tmp_path / "base")
+    base = policy_folder(tmp_path / "base")
     common = [f"--runs={tmp_path / 'runs'}", f"--results={results}", f"--base={base}", "--n_episodes=4"]
     exp_mod.main(["evaluate", "--variants=base", "--settings=low_wo,med_w", *common])
     written = sorted(p.name for p in (results / "eval").glob("*.json"))
@@ -311,7 +304,7 @@ def test_deterministic_variants_are_measured_against_their_own_base(tmp_path, mo
     commands: list[list[str]] = []
     monkeypatch.setattr(exp_mod, "_run", _fake_eval(commands))
     runs, results = tmp_path / "runs", tmp_path / "results"
-    base = _policy_folder(tmp_path / "base")
+    base = policy_folder(tmp_path / "base")
     common = [f"--runs={runs}", f"--results={results}", f"--base={base}", "--n_episodes=4", "--chunk=4"]
     exp_mod.main(["evaluate", "--variants=resip_det", *common])
     det = [c for c in commands if "--policy.base_initial_noise=zero" in c]
@@ -374,9 +367,9 @@ def test_a_mid_run_checkpoint_is_kept_and_evaluated_beside_its_base(tmp_path, mo
     commands: list[list[str]] = []
     monkeypatch.setattr(exp_mod, "_run", _fake_eval(commands))
     runs, results = tmp_path / "runs", tmp_path / "results"
-    base = _policy_folder(tmp_path / "base")
+    base = policy_folder(tmp_path / "base")
     checkpoint = runs / "resip_det" / "checkpoints" / "000028" / "pretrained_model"
-    source = _policy_folder(checkpoint, _korr_weights(1))
+    source = policy_folder(checkpoint, _korr_weights(1))
     common = [f"--runs={runs}", f"--results={results}", f"--base={base}", "--n_episodes=4", "--chunk=4"]
     exp_mod.main(["evaluate", "--variants=resip_det", "--checkpoint=28", "--settings=low_wo", *common])
     kept = runs / "resip_det" / "evaluated" / "000028" / "pretrained_model"
