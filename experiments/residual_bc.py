@@ -12,7 +12,7 @@ states the demos do not cover, and only what the rollouts themselves reward can 
         --seed=1000 --output=runs/resip_vs_korr/residual_bc/pretrained_model
     python experiments/residual_bc.py evaluate --policy=runs/resip_vs_korr/residual_bc/pretrained_model \\
         --name=residual_bc_low_wo --base_record=results/resip_vs_korr/eval/base_det_low_wo.json \\
-        --n_episodes=200 --output=results/residual_bc
+        --n_episodes=400 --output=results/residual_bc
 
     python experiments/residual_bc.py score \\
         --policy=runs/resip_vs_korr/resip_td3/evaluated/000024/pretrained_model \\
@@ -24,7 +24,8 @@ network) and starts from a fresh residual; one tenth of the demo episodes is hel
 of the gap the fitted residual closes on frames it did not see. `evaluate` runs `lerobot-korr-eval` on the
 seeds and chunks the base's pooled record was made of (40 episodes each from 500000, as `resip_vs_korr.py
 evaluate` runs them), so the episodes pair one to one, and writes the pooled record and the McNemar
-comparison.
+comparison; a base record of fewer episodes than `--n_episodes` is first extended with its own recorded
+command.
 `export` copies a save to a new folder (its base then named relative to that folder).
 `score` measures how far any korr save's residual (a TD3 or PPO checkpoint's) goes toward the expert on the
 demo frames: the share of the gap it closes, negative where it moves away.
@@ -182,9 +183,15 @@ def save(policy: Any, directory: Path) -> None:
         pipeline.save_pretrained(directory)
 
 
+def recorded_chunks(base: dict) -> list[tuple[int, int, str]]:
+    """(first seed, episodes, command) of each `lerobot-korr-eval` run a pooled record was made of, by
+    first seed."""
+    return sorted((int(_flags(c)["--seed"]), int(_flags(c)["--n_episodes"]), c) for c in base["commands"])
+
+
 def chunk_ranges(base: dict) -> list[tuple[int, int]]:
     """(first seed, episodes) of each `lerobot-korr-eval` run a pooled record was made of, by first seed."""
-    return sorted((int(_flags(c)["--seed"]), int(_flags(c)["--n_episodes"])) for c in base["commands"])
+    return [(seed, episodes) for seed, episodes, _ in recorded_chunks(base)]
 
 
 def _flags(command: str) -> dict[str, str]:
@@ -225,9 +232,9 @@ def extended_base(base_record: Path, n_episodes: int, output: Path) -> tuple[dic
     base = json.loads(base_record.read_text())
     if base["episodes"] >= n_episodes:
         return base, base_record
-    commands = sorted(base["commands"], key=lambda c: int(_flags(c)["--seed"]))
-    first = Path(_flags(commands[0])["--output"])
-    first_seed, size = chunk_ranges(base)[0]
+    chunks = recorded_chunks(base)
+    first_seed, size, template = chunks[0]
+    first = Path(_flags(template)["--output"])
     suffix = f"_{first_seed}.json"
     if not first.name.endswith(suffix):
         raise ValueError(f"{base_record}: its first chunk {first} is not named <name>{suffix}")
@@ -238,18 +245,18 @@ def extended_base(base_record: Path, n_episodes: int, output: Path) -> tuple[dic
             f"{base['policy']} has changed since {base_record} measured it (sha256 {now[:12]}, recorded "
             f"{recorded[:12]}): its record cannot be extended with episodes of another policy"
         )
-    chunks = [Path(_flags(c)["--output"]) for c in commands]
-    last_seed, last_episodes = chunk_ranges(base)[-1]
+    outputs = [Path(_flags(command)["--output"]) for _, _, command in chunks]
+    last_seed, last_episodes, _ = chunks[-1]
     end = first_seed + n_episodes
     for start in range(last_seed + last_episodes, end, size):
         out = first.with_name(first.name[: -len(suffix)] + f"_{start}.json")
         if not out.exists():
-            subprocess.run(chunk_command(commands[0], start, min(size, end - start), out), check=True)
-        chunks.append(out)
-    missing = [str(c) for c in chunks if not c.exists()]
+            subprocess.run(chunk_command(template, start, min(size, end - start), out), check=True)
+        outputs.append(out)
+    missing = [str(o) for o in outputs if not o.exists()]
     if missing:
         raise FileNotFoundError(f"{base_record}: its chunk records {missing} are missing")
-    pooled = pooled_record([json.loads(c.read_text()) for c in chunks])
+    pooled = pooled_record([json.loads(o.read_text()) for o in outputs])
     write_json_record(output / base_record.name, {**pooled, "policy_sha256": now})
     return pooled, output / base_record.name
 
@@ -262,10 +269,9 @@ def evaluate(policy: str, name: str, base_record: Path, n_episodes: int, output:
 
     base, base_path = extended_base(base_record, n_episodes, output)
     mine = []
-    for command in sorted(base["commands"], key=lambda c: int(_flags(c)["--seed"])):
+    for start, episodes, command in recorded_chunks(base):
         if sum(r["episodes"] for r in mine) >= n_episodes:
             break
-        start, episodes = int(_flags(command)["--seed"]), int(_flags(command)["--n_episodes"])
         out = output / "chunks" / f"{name}_{start}.json"
         if not out.exists():
             subprocess.run(chunk_command(command, start, episodes, out, policy), check=True)

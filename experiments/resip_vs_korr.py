@@ -142,8 +142,9 @@ VARIANTS["korr_stable_td3"] = ["--policy.dynamics=koopman", "--policy.koopman_op
 # A/B'd: the BC gradient 2 * b * gap at the demos' typical gap (~0.01 of the normalized action) matches a
 # Q slope of order one (Q's spread over actions a few exploration sizes, 0.0135, apart).
 VARIANTS["resip_td3_bc"] = [*VARIANTS["resip_td3"], "--td3.bc_weight=50.0"]
-# resip_td3_bc started from the residual fitted to the demos (experiments/residual_bc.py fit: 54/200 against
-# the deterministic base's 39 at low w/o), so the critic learns around a policy that already wins more.
+# resip_td3_bc started from the residual fitted to the demos (experiments/residual_bc.py fit: 107/400 against
+# the deterministic base's 64 at low w/o, p = 1.3e-4), so the critic learns around a policy that already
+# wins more.
 RESIDUAL_BC = "runs/resip_vs_korr/residual_bc/pretrained_model"
 VARIANTS["resip_td3_from_bc"] = [*VARIANTS["resip_td3_bc"], f"--policy.path={RESIDUAL_BC}"]
 # resip_det with the env's progress shaping (docs/world.md#reward-shaping): every step also rewards the
