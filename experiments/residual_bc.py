@@ -21,7 +21,8 @@ states the demos do not cover, and only what the rollouts themselves reward can 
 
 `fit` takes only the config of `--policy` (its base, sampler, `action_scale`, residual dimensions and
 network) and starts from a fresh residual; one tenth of the demo episodes is held out to report how much
-of the gap the fitted residual closes on frames it did not see. `evaluate` runs `lerobot-korr-eval` on the
+of the gap the fitted residual closes on frames it did not see. `--episodes=N` fits on the first N demo
+episodes only (what fewer demos keep of the gain; the relabelling is the whole dataset's cache entry). `evaluate` runs `lerobot-korr-eval` on the
 seeds and chunks the base's pooled record was made of (40 episodes each from 500000, as `resip_vs_korr.py
 evaluate` runs them), so the episodes pair one to one, and writes the pooled record and the McNemar
 comparison; a base record of fewer episodes than `--n_episodes` is first extended with its own recorded
@@ -102,8 +103,10 @@ def fit(
     lr: float,
     batch_size: int,
     held_out: float,
+    episodes: int | None = None,
 ) -> tuple[Any, dict]:
-    """A fresh residual of `policy_path`'s config fitted to the demo gaps; the policy and a fit record."""
+    """A fresh residual of `policy_path`'s config fitted to the demo gaps (of the first `episodes` demo
+    episodes only, when given); the policy and a fit record."""
     import torch
     from tqdm import tqdm
 
@@ -113,6 +116,13 @@ def fit(
     torch.manual_seed(seed)
     policy = KORRPolicy(load_policy(policy_path).config)
     gaps = demo_gaps(policy, demos, cache, seed)
+    if episodes is not None:
+        # Relabelled with the whole dataset (its cache entry), then cut: with a deterministic base these
+        # are the actions a relabelling of the first `episodes` alone gives (up to rounding), at no cost.
+        if episodes > int(gaps.episode.max()) + 1:
+            raise ValueError(f"--episodes={episodes}, but {demos} holds {int(gaps.episode.max()) + 1}")
+        keep = torch.from_numpy(gaps.episode < episodes)
+        gaps = DemoGaps(gaps.x[keep], gaps.a_base[keep], gaps.target[keep], gaps.episode[keep.numpy()])
     test = torch.from_numpy(split_episodes(gaps.episode, held_out, seed))
     scale = float(policy.config.action_scale)
     zero_mse = {
@@ -307,6 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--lr", type=float, default=1e-3)
     f.add_argument("--batch_size", type=int, default=1024)
     f.add_argument("--held_out", type=float, default=0.1, help="share of demo episodes held out")
+    f.add_argument("--episodes", type=int, default=None, help="fit on the first N demo episodes only")
     f.add_argument("--output", type=Path, required=True, help="the korr save to write")
     c = sub.add_parser("score")
     c.add_argument("--policy", required=True, help="a korr save whose residual is scored")
@@ -341,8 +352,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)  # beside a training run on 2 cores
     t0 = time.perf_counter()
     if args.stage == "fit":
-        for name in ("epochs", "batch_size"):
-            if getattr(args, name) < 1:
+        for name in ("epochs", "batch_size", "episodes"):
+            if getattr(args, name) is not None and getattr(args, name) < 1:
                 parser.error(f"--{name} must be positive, got {getattr(args, name)}")
         if not 0 < args.held_out < 1:
             parser.error(f"--held_out must be in (0, 1), got {args.held_out}")
@@ -355,6 +366,7 @@ def main(argv: list[str] | None = None) -> int:
             args.lr,
             args.batch_size,
             args.held_out,
+            args.episodes,
         )
         save(policy, args.output)
         record.update(provenance, policy=args.policy, demos=args.demos, saved=str(args.output))

@@ -59,6 +59,11 @@ def test_fit_closes_the_gap_and_the_save_acts_as_fitted(tmp_path):
     assert record["zero_residual_gap_mse"]["train"] > 0
     assert record["gap_closed"]["train"] > 0.5
     assert record["command"].startswith("python experiments/residual_bc.py fit")
+    # On the first episodes only: fewer frames, the same episodes' gaps.
+    _, first_two = bc.fit(str(tmp_path / "start"), str(demos), None, 0, 1, 1e-3, 16, 0.5, episodes=2)
+    assert first_two["episodes"] == 2 and 0 < first_two["frames"] < record["frames"]
+    with pytest.raises(ValueError, match=r"--episodes=5, but .* holds 4"):
+        bc.fit(str(tmp_path / "start"), str(demos), None, 0, 1, 1e-3, 16, 0.5, episodes=5)
 
     fitted = load_policy(str(out))
     assert fitted.config.action_scale == 0.5 and fitted.config.residual_squash == "tanh"
@@ -97,6 +102,8 @@ def test_bad_fit_arguments_are_refused(tmp_path):
         main(["fit", "--policy=x", "--demos=y", "--epochs=0", f"--output={tmp_path / 'o'}"])
     with pytest.raises(SystemExit):
         main(["fit", "--policy=x", "--demos=y", "--held_out=1.5", f"--output={tmp_path / 'o'}"])
+    with pytest.raises(SystemExit):
+        main(["fit", "--policy=x", "--demos=y", "--episodes=0", f"--output={tmp_path / 'o'}"])
 
 
 def test_chunk_ranges_are_read_from_the_base_records_commands():

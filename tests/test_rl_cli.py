@@ -128,6 +128,23 @@ def test_train_push_ctrl_c_resume_and_refused_shape_change(tmp_path, base_dir, h
     assert evaluated.returncode == 0, evaluated.stderr[-3000:]
     assert json.loads((eval_dir / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
 
+    # A new run from the pushed policy (`--policy.path=<repo id>`, as `lerobot-train` fine-tunes a Hub
+    # policy): the Hub's config (no --policy.* flag here but the path), its weights, the base it names.
+    from_hub = tmp_path / "from_hub"
+    command = [a for a in _command(base_dir, from_hub, "--num_iterations=1") if not a.startswith("--policy.")]
+    started = subprocess.run(
+        [*command, f"--policy.path={REFINED_REPO}"],
+        env=_env(tmp_path, hub.url),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert started.returncode == 0, started.stderr[-3000:]
+    save = from_hub / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((save / "config.json").read_text())
+    assert config["obs_lift_dim"] == 16 and config["actor_hidden_size"] == 32  # the pushed config's
+    assert (save / config["base_policy_path"]).resolve() == base_dir.resolve()
+
     # Ctrl-C (SIGINT to the trainer) once the first checkpoint exists; the run must save and exit 130.
     killed = tmp_path / "killed"
     proc = spawn(

@@ -149,6 +149,25 @@ def test_replay_ring_overwrites_the_oldest_and_round_trips_through_a_checkpoint(
         TransitionReplay(5, 2, 3, 1, 2, 0.9).load_state_dict(state["replay"])
 
 
+def test_mixed_batches_flag_their_demo_rows_whichever_source_comes_first():
+    """The TD3+BC term finds the demo rows by the replay's flag, not by the mixer's concatenation order."""
+    from lerobot.rl.data_sources.data_mixer import OnlineOfflineMixer
+
+    online = TransitionReplay(4, 2, 3, 1, n_step=2, gamma=0.9, generator=torch.Generator().manual_seed(0))
+    demos = TransitionReplay(
+        4, 1, 3, 1, n_step=2, gamma=0.9, generator=torch.Generator().manual_seed(1), demo=True
+    )
+    for step in range(3):
+        online.add(**_row(step))
+        demos.add(**_row(100 + step, num_envs=1))
+    for first, second, ratio in ((online, demos, 0.75), (demos, online, 0.25)):
+        batch = OnlineOfflineMixer(first, second, online_ratio=ratio).sample(8)  # type: ignore[arg-type]
+        flag = batch["complementary_info"]["demo"] > 0
+        # Demo rows are the ones whose state came from the demo replay (x >= 100 here).
+        assert torch.equal(flag, batch["state"]["x"][:, 0] >= 100), flag
+        assert int(flag.sum()) == 2
+
+
 def test_replay_rollback_restores_overwritten_rows_and_the_cut():
     replay = TransitionReplay(3, 1, 3, 1, n_step=2, gamma=0.9)
     for step in range(3):

@@ -3,6 +3,7 @@ tiny random diffusion base: outputs, resume, Ctrl-C, bad input, non-finite value
 
 import errno
 import json
+import logging
 import math
 import os
 import shutil
@@ -338,7 +339,7 @@ def test_resume_after_moving_the_run_and_its_base_together(tmp_path, base_dir):
         train(other, make_env=make_point_env)
 
 
-def test_policy_path_starts_a_new_run_from_a_saves_weights(tmp_path, base_dir, monkeypatch):
+def test_policy_path_starts_a_new_run_from_a_saves_weights(tmp_path, base_dir, monkeypatch, caplog):
     # `lerobot-korr-train --policy.path=<korr save>`, as `lerobot-train --policy.path=` fine-tunes a save:
     # the save's config (CLI flags over it) and its weights, the base found relative to the save.
     import sys
@@ -379,3 +380,10 @@ def test_policy_path_starts_a_new_run_from_a_saves_weights(tmp_path, base_dir, m
     named.policy = None
     named.validate()
     assert named.policy.base_policy_path == str((tmp_path / "moved" / "base").resolve())
+    # A policy read from a config file's `policy:` section gives way to the save's, and the user is told.
+    from_file = train_config(tmp_path / "d", base_dir)
+    assert from_file.policy is not None and from_file.policy.state_clip != 9.0
+    with caplog.at_level(logging.WARNING, logger="lerobot_korr.rl.config"):
+        from_file.validate()
+    assert from_file.policy.state_clip == 9.0
+    assert "replaces the config file's policy section (korr policy)" in caplog.text

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,8 @@ from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_korr.policy.configuration_korr import CRITIC_INPUT_CHOICES
 from lerobot_korr.rl.checkpoint import RUN_LOCK_NAME
+
+logger = logging.getLogger(__name__)
 
 TRAIN_CONFIG_NAME = "train_config.json"
 # The learners `--algorithm` names; `lerobot_korr.rl.algorithms.ALGORITHMS` maps each to its class.
@@ -457,6 +460,15 @@ class KORRTrainConfig:
         if path is None:
             return
         overrides = parser.get_yaml_overrides("policy") + (parser.get_cli_overrides("policy") or [])
+        if self.policy is not None and getattr(self.policy, "pretrained_path", None) is None:
+            # The parser hands draccus no --policy.* flag once --policy.path is given, so a policy here came
+            # from a --config_path file's `policy:` section; like lerobot-train, the save's config wins.
+            logger.warning(
+                "--policy.path=%s replaces the config file's policy section (%s policy); pass any of its "
+                "fields you want to keep as --policy.<field> flags",
+                path,
+                self.policy.type,
+            )
         self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
         self.policy.pretrained_path = Path(path)
         # From here on a local base is its absolute folder: one named on the command line is relative to

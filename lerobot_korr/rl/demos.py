@@ -330,6 +330,7 @@ def load_demo_replay(
         gamma,
         generator=generator,
         device=base.device,
+        demo=True,
     )
     replay.add_rows(**rows)
     return replay

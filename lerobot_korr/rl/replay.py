@@ -79,6 +79,7 @@ class TransitionReplay:
         generator: torch.Generator | None = None,
         device: torch.device | str = "cpu",
         storage_device: torch.device | str = "cpu",
+        demo: bool = False,
     ) -> None:
         if capacity_rows < 1 or num_envs < 1 or n_step < 1:
             raise ValueError(
@@ -89,6 +90,9 @@ class TransitionReplay:
         self.n_step, self.gamma = int(n_step), float(gamma)
         self.generator = generator
         self.device, self.storage_device = torch.device(device), torch.device(storage_device)
+        # Every sampled row carries this flag (complementary_info["demo"]), so that a loss on the demo rows
+        # of a mixed batch finds them whatever order the mixer concatenated its sources in.
+        self.demo = bool(demo)
         self.storage: dict[str, Tensor] = {
             name: torch.zeros(self.capacity_rows, self.num_envs, *self._trailing(kind), dtype=dtype).to(
                 self.storage_device
@@ -160,7 +164,7 @@ class TransitionReplay:
         state/next_state: {"x", "a_base"} at the start and at the bootstrap row; action: a_exe; reward: the
         n-step discounted reward sum; done: the window ended in a terminal step; truncated: it ended in a
         truncation or cut; complementary_info: discount (gamma^m, 0 after a terminal step), x_next (the
-        one-step next state, for the dynamics loss), dynamics_mask, steps (m)."""
+        one-step next state, for the dynamics loss), dynamics_mask, steps (m), demo (1.0 in a demo replay)."""
         k = torch.arange(self.n_step)
         window = logical[:, None] + k[None, :]
         valid = window < self.total
@@ -191,6 +195,7 @@ class TransitionReplay:
                 "x_next": at("x_next", logical),
                 "dynamics_mask": at("dynamics_mask", logical),
                 "steps": (last + 1).float().to(self.device),
+                "demo": torch.full((logical.shape[0],), float(self.demo), device=self.device),
             },
         )
 

@@ -424,9 +424,8 @@ class TD3Algorithm(Algorithm):
                 self.critic.requires_grad_(True)
             loss = actor_loss
             losses["actor_loss"] = float(actor_loss.detach())
-            if td3.bc_weight > 0 and self.demos is not None:
-                # OnlineOfflineMixer puts its online rows first, max(1, int(batch * ratio)) of them.
-                demo = slice(max(1, int(td3.batch_size * td3.online_ratio)), None)
+            demo = info["demo"] > 0
+            if td3.bc_weight > 0 and bool(demo.any()):
                 bc = ((acted[demo] - a_exe[demo]) * mask).pow(2).sum(-1).mean()
                 loss = loss + td3.bc_weight * bc
                 losses["bc_loss"] = float(bc.detach())
@@ -543,6 +542,7 @@ class TD3Algorithm(Algorithm):
                 self.cfg.td3.gamma,
                 generator=self.trainer.generator,
                 device=self.device,
+                demo=True,
             )
             self.demos.load_state_dict(demos)
 
