@@ -22,11 +22,11 @@ states the demos do not cover, and only what the rollouts themselves reward can 
 `fit` takes only the config of `--policy` (its base, sampler, `action_scale`, residual dimensions and
 network) and starts from a fresh residual; one tenth of the demo episodes is held out to report how much
 of the gap the fitted residual closes on frames it did not see. `--episodes=N` fits on the first N demo
-episodes only (what fewer demos keep of the gain; the relabelling is the whole dataset's cache entry). `evaluate` runs `lerobot-korr-eval` on the
-seeds and chunks the base's pooled record was made of (40 episodes each from 500000, as `resip_vs_korr.py
-evaluate` runs them), so the episodes pair one to one, and writes the pooled record and the McNemar
-comparison; a base record of fewer episodes than `--n_episodes` is first extended with its own recorded
-command.
+episodes only (what fewer demos keep of the gain; the relabelling is the whole dataset's cache entry).
+`evaluate` runs `lerobot-korr-eval` on the seeds and chunks the base's pooled record was made of (40
+episodes each from 500000, as `resip_vs_korr.py evaluate` runs them), so the episodes pair one to one, and
+writes the pooled record and the McNemar comparison; a base record of fewer episodes than `--n_episodes`
+is first extended with its own recorded command.
 `export` copies a save to a new folder (its base then named relative to that folder).
 `score` measures how far any korr save's residual (a TD3 or PPO checkpoint's) goes toward the expert on the
 demo frames: the share of the gap it closes, negative where it moves away.

@@ -147,6 +147,14 @@ VARIANTS["resip_td3_bc"] = [*VARIANTS["resip_td3"], "--td3.bc_weight=50.0"]
 # wins more.
 RESIDUAL_BC = "runs/resip_vs_korr/residual_bc/pretrained_model"
 VARIANTS["resip_td3_from_bc"] = [*VARIANTS["resip_td3_bc"], f"--policy.path={RESIDUAL_BC}"]
+# resip_td3_from_bc with a tenth of its BC weight: at 50 its actor stayed on the fit (at iteration 12 it
+# closed 94 % of the demo gap, as the fit did: results/residual_bc/resip_td3_from_bc_it12_score.json) and
+# its 200 seeds at iteration 20 (48) were neither above nor below the fit's 54, so the critic barely moved it.
+VARIANTS["resip_td3_from_bc_w5"] = [
+    *VARIANTS["resip_td3"],
+    "--td3.bc_weight=5.0",
+    f"--policy.path={RESIDUAL_BC}",
+]
 # resip_det with the env's progress shaping (docs/world.md#reward-shaping): every step also rewards the
 # increase of the threaded assembly's progress, a potential a critic can predict, where resip_det's
 # critic did not predict success (results/ppo_signal/). Weight 1: all the progress is worth one success.
@@ -169,6 +177,7 @@ ON_BASE_DET = (
     "korr_stable_td3",
     "resip_td3_bc",
     "resip_td3_from_bc",
+    "resip_td3_from_bc_w5",
     "resip_det_shaped",
     "resip_det_std2",
     "korr_stable_det_std2",
@@ -193,6 +202,7 @@ LABELS = {
     "korr_stable_td3": "KORR (stable A), TD3 with demos",
     "resip_td3_bc": "ResiP-style residual, TD3+BC with demos",
     "resip_td3_from_bc": "ResiP-style residual fitted to the demos, then TD3+BC",
+    "resip_td3_from_bc_w5": "ResiP-style residual fitted to the demos, then TD3+BC, BC weight 5",
     "resip_det_shaped": "ResiP, issue 29 settings, progress-shaped reward",
     "resip_det_std2": "ResiP, issue 29 settings, exploration log std -2",
     "korr_stable_det_std2": "KORR (stable A), issue 29 settings, exploration log std -2",
