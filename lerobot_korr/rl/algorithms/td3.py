@@ -424,8 +424,8 @@ class TD3Algorithm(Algorithm):
                 self.critic.requires_grad_(True)
             loss = actor_loss
             losses["actor_loss"] = float(actor_loss.detach())
-            demo = info["demo"] > 0
-            if td3.bc_weight > 0 and bool(demo.any()):
+            demo = info["demo"] > 0 if td3.bc_weight > 0 else None
+            if demo is not None and bool(demo.any()):
                 bc = ((acted[demo] - a_exe[demo]) * mask).pow(2).sum(-1).mean()
                 loss = loss + td3.bc_weight * bc
                 losses["bc_loss"] = float(bc.detach())
