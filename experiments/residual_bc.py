@@ -25,8 +25,9 @@ of the gap the fitted residual closes on frames it did not see. `--episodes=N` f
 episodes only (what fewer demos keep of the gain; the relabelling is the whole dataset's cache entry).
 `evaluate` runs `lerobot-korr-eval` on the seeds and chunks the base's pooled record was made of (40
 episodes each from 500000, as `resip_vs_korr.py evaluate` runs them), so the episodes pair one to one, and
-writes the pooled record and the McNemar comparison; a base record of fewer episodes than `--n_episodes`
-is first extended with its own recorded command.
+writes the pooled record and the McNemar comparison, `<name>_vs_<the base record's name>.json` (the
+"base" may be any policy's record, such as the fitted residual a later run started from); a base record of
+fewer episodes than `--n_episodes` is first extended with its own recorded command.
 `export` copies a save to a new folder (its base then named relative to that folder).
 `score` measures how far any korr save's residual (a TD3 or PPO checkpoint's) goes toward the expert on the
 demo frames: the share of the gap it closes, negative where it moves away.
@@ -398,7 +399,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         comparison = evaluate(args.policy, args.name, args.base_record, args.n_episodes, args.output)
         comparison.update(provenance)
-        write_json_record(args.output / f"{args.name}_vs_base.json", comparison)
+        write_json_record(args.output / f"{args.name}_vs_{args.base_record.stem}.json", comparison)
         print(json.dumps({k: v for k, v in comparison.items() if not isinstance(v, (dict, list))}, indent=1))
     return 0
 

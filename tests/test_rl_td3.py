@@ -20,6 +20,7 @@ from rl_fixtures import (
     make_point_env,
     make_tiny_base,
     metric_rows,
+    td3_config,
     train_config,
     write_point_demos,
 )
@@ -36,28 +37,6 @@ from lerobot_korr.rl.trainer import train
 @pytest.fixture(scope="module")
 def base_dir(tmp_path_factory) -> Path:
     return make_tiny_base(tmp_path_factory.mktemp("td3_base") / "diffusion")
-
-
-def td3_config(tmp_path: Path, base_dir: Path, td3: dict | None = None, **overrides):
-    """`train_config`'s small point-env run with the TD3 learner, sized to update from the first steps."""
-    policy = {"residual_squash": "tanh", **overrides.pop("policy", {})}
-    overrides.setdefault("algorithm", "td3")
-    # Small matmuls: a second thread only adds synchronization (12x slower updates on a loaded VM).
-    overrides.setdefault("torch_num_threads", 1)
-    cfg = train_config(tmp_path, base_dir, policy=policy, **overrides)
-    small = dict(
-        learning_starts=8,
-        critic_warmup_updates=4,
-        utd_ratio=0.5,
-        batch_size=32,
-        critic_hidden_size=32,
-        num_critics=4,
-        replay_capacity=400,
-        lr_actor=1e-3,
-        actor_update_interval=2,
-    )
-    cfg.td3 = TD3Config(**{**small, **(td3 or {})})
-    return cfg
 
 
 # ------------------------------------------------------------------------------------------------------------
