@@ -118,6 +118,19 @@ DEMO_COMMAND = [
     "--repo_id=local/one_leg_low300",
     f"--root={DEMOS}",
 ]
+# The same demos with the env's progress shaping in their rewards, for the shaped TD3 variant (a replay
+# refuses demos whose rewards differ from its env's); the same seeds give the same frames, so the relabel
+# cache entry is shared.
+DEMOS_SHAPED = "runs/resip_vs_korr/demos/one_leg_low300_shaped1"
+DEMO_COMMANDS = {
+    DEMOS: DEMO_COMMAND,
+    DEMOS_SHAPED: [
+        *(f for f in DEMO_COMMAND if not f.startswith(("--root=", "--repo_id="))),
+        "--reward_shaping=1.0",
+        "--repo_id=local/one_leg_low300_shaped1",
+        f"--root={DEMOS_SHAPED}",
+    ],
+}
 TD3_FLAGS = [
     *BASE_DET_FLAGS,
     "--algorithm=td3",
@@ -155,6 +168,16 @@ VARIANTS["resip_td3_from_bc_w5"] = [
     "--td3.bc_weight=5.0",
     f"--policy.path={RESIDUAL_BC}",
 ]
+# resip_td3_from_bc_w5 with the env's progress shaping (docs/world.md#reward-shaping): resip_td3_from_bc's
+# critic at 246k env steps ranked the episodes that went on to win below the rest at t = 100 (AUC 0.29) and
+# preferred the policy's action to the expert's on 68 % of the demo frames
+# (results/td3_critic/resip_td3_from_bc_000022.json): under the success reward alone a win 300 steps ahead
+# is worth 0.05. Progress is a function of the state, a target the critic can fit from the first steps.
+VARIANTS["resip_td3_from_bc_w5_shaped"] = [
+    *VARIANTS["resip_td3_from_bc_w5"],
+    "--env.reward_shaping=1.0",
+    f"--td3.demo_datasets=[{DEMOS_SHAPED}]",
+]
 # resip_det with the env's progress shaping (docs/world.md#reward-shaping): every step also rewards the
 # increase of the threaded assembly's progress, a potential a critic can predict, where resip_det's
 # critic did not predict success (results/ppo_signal/). Weight 1: all the progress is worth one success.
@@ -178,6 +201,7 @@ ON_BASE_DET = (
     "resip_td3_bc",
     "resip_td3_from_bc",
     "resip_td3_from_bc_w5",
+    "resip_td3_from_bc_w5_shaped",
     "resip_det_shaped",
     "resip_det_std2",
     "korr_stable_det_std2",
@@ -203,6 +227,8 @@ LABELS = {
     "resip_td3_bc": "ResiP-style residual, TD3+BC with demos",
     "resip_td3_from_bc": "ResiP-style residual fitted to the demos, then TD3+BC",
     "resip_td3_from_bc_w5": "ResiP-style residual fitted to the demos, then TD3+BC, BC weight 5",
+    "resip_td3_from_bc_w5_shaped": "ResiP-style residual fitted to the demos, then TD3+BC, BC weight 5, "
+    "progress-shaped reward",
     "resip_det_shaped": "ResiP, issue 29 settings, progress-shaped reward",
     "resip_det_std2": "ResiP, issue 29 settings, exploration log std -2",
     "korr_stable_det_std2": "KORR (stable A), issue 29 settings, exploration log std -2",
@@ -288,14 +314,20 @@ def _run(command: list[str]) -> None:
         sys.exit(done.returncode)
 
 
+def demo_dataset_of(variant: str) -> str | None:
+    """The demo dataset a variant's replay reads: its last `--td3.demo_datasets` flag, as draccus takes it."""
+    flags = [f for f in VARIANTS[variant] if f.startswith("--td3.demo_datasets=")]
+    return flags[-1].split("=", 1)[1].strip("[]") if flags else None
+
+
 def collect_demos(exp: Experiment, variant: str) -> None:
     """The demonstrations a TD3 variant's replay reads, collected once (the same 300 expert episodes for
     every run: `lerobot-korr-collect` is deterministic in its seeds)."""
-    if not any(flag.startswith("--td3.demo_datasets=") for flag in VARIANTS[variant]):
+    demos = demo_dataset_of(variant)
+    if demos is None or (REPO / demos / "meta" / "info.json").exists():
         return
-    if (REPO / DEMOS / "meta" / "info.json").exists():
-        return
-    _run([str(BIN / DEMO_COMMAND[0]), *DEMO_COMMAND[1:]])
+    command = DEMO_COMMANDS[demos]
+    _run([str(BIN / command[0]), *command[1:]])
 
 
 def train(exp: Experiment, variants: list[str]) -> None:

@@ -16,7 +16,7 @@ from lerobot.envs.utils import preprocess_observation
 
 from lerobot_korr.envs import GYM_ID, BatchedVectorEnv, FurnitureEnvConfig, make_vector_env
 from lerobot_korr.envs.vector import FurnitureEnvFactory
-from lerobot_korr.scripts.collect_demos import CollectConfig, collect
+from lerobot_korr.scripts.collect_demos import COLLECT_RECORD, CollectConfig, collect
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -224,6 +224,9 @@ def test_expert_dataset_round_trip(tmp_path):
     last = ds[ds.meta.episodes["dataset_to_index"][0] - 1]
     assert bool(last["next.success"]) and bool(last["next.done"])
     assert first["task"] == env.task_description
+    # The rewards' shaping is recorded beside LeRobot's metadata, for learners that replay them.
+    record = json.loads((root / COLLECT_RECORD).read_text())
+    assert record["reward_shaping"] == 0.0 and record["task"] == "reach" and record["seed"] == 5
 
 
 def test_execution_noise_comes_in_held_bursts_and_touches_only_the_position():

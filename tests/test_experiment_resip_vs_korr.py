@@ -331,6 +331,7 @@ def test_every_variant_is_a_valid_training_config_and_td3_collects_its_demos_fir
     from lerobot.configs import parser
 
     from lerobot_korr.rl.config import KORRTrainConfig
+    from lerobot_korr.scripts.collect_demos import CollectConfig
 
     exp_mod = load_experiment("resip_vs_korr")
     exp = exp_mod.Experiment()
@@ -343,11 +344,17 @@ def test_every_variant_is_a_valid_training_config_and_td3_collects_its_demos_fir
         cfg.validate()
         assert cfg.algorithm == ("td3" if "_td3" in variant else "ppo"), variant
         if cfg.algorithm == "td3":
-            assert cfg.policy.residual_squash == "tanh" and cfg.td3.demo_datasets == [exp_mod.DEMOS]
+            demos = exp_mod.demo_dataset_of(variant)
+            assert cfg.policy.residual_squash == "tanh" and cfg.td3.demo_datasets == [demos], variant
+            # Its demos are collected with the rewards its env gives (a replay refuses others).
+            collect = draccus.parse(
+                config_class=CollectConfig, args=exp_mod.DEMO_COMMANDS[demos][1:], config_path=None
+            )
+            assert collect.reward_shaping == cfg.env.reward_shaping, variant
 
     commands: list[list[str]] = []
     monkeypatch.setattr(exp_mod, "_run", commands.append)
-    monkeypatch.setattr(exp_mod, "DEMOS", "runs/resip_vs_korr/demos/absent_in_this_test")
+    monkeypatch.setattr(exp_mod, "REPO", tmp_path)  # no demos collected there
     exp = exp_mod.Experiment(runs=tmp_path / "runs")  # no run has started there
     exp_mod.train(exp, ["resip_td3"])
     assert (
@@ -357,6 +364,9 @@ def test_every_variant_is_a_valid_training_config_and_td3_collects_its_demos_fir
     commands.clear()
     exp_mod.train(exp, ["resip"])  # a PPO variant reads no demos
     assert [Path(c[0]).name for c in commands] == ["lerobot-korr-train"]
+    commands.clear()
+    exp_mod.train(exp, ["resip_td3_from_bc_w5_shaped"])  # its own, shaped, demos
+    assert "--reward_shaping=1.0" in commands[0] and Path(commands[1][0]).name == "lerobot-korr-train"
 
 
 def test_a_mid_run_checkpoint_is_kept_and_evaluated_beside_its_base(tmp_path, monkeypatch):

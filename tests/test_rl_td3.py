@@ -220,6 +220,24 @@ def test_residual_squash_is_validated():
 # demos
 
 
+def test_demo_rewards_must_carry_the_envs_shaping(tmp_path):
+    from lerobot_korr.rl.demos import check_demo_reward_shaping
+    from lerobot_korr.scripts.collect_demos import COLLECT_RECORD
+
+    root = tmp_path / "demos"
+    (root / "meta").mkdir(parents=True)
+    # No record (an older collection, another tool's): the sparse reward, which a shaped env refuses.
+    check_demo_reward_shaping(str(root), 0.0)
+    with pytest.raises(ValueError, match=r"has no meta/korr_collect.json .* reward_shaping is 1.0"):
+        check_demo_reward_shaping(str(root), 1.0)
+    (root / COLLECT_RECORD).write_text(json.dumps({"reward_shaping": 1.0}))
+    check_demo_reward_shaping(str(root), 1.0)
+    with pytest.raises(
+        ValueError, match=r"collected with reward_shaping=1.0, but the env's reward_shaping is 0.0"
+    ):
+        check_demo_reward_shaping(str(root), 0.0)
+
+
 def test_demo_relabelling_uses_the_base_action_on_each_demo_observation(tmp_path):
     """With one action per chunk, the base run online over an episode starts a fresh chunk from its real
     observation history at every frame: the relabelling must give exactly those actions."""

@@ -63,6 +63,38 @@ def open_dataset(name: str) -> Any:
     return LeRobotDataset(name)
 
 
+def dataset_root(name: str) -> Path:
+    """Where `open_dataset(name)` reads: the folder itself, or the repo id's folder in LeRobot's cache."""
+    path = Path(name).expanduser()
+    if path.is_dir():
+        return path
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    return Path(HF_LEROBOT_HOME) / name
+
+
+def check_demo_reward_shaping(name: str, reward_shaping: float) -> None:
+    """The demo dataset's rewards must be the env's: its `next.reward` is replayed beside the online ones.
+    lerobot-korr-collect records the shaping weight it collected with; a dataset without that record (an
+    older collection or another tool's) is taken as the sparse reward, which only a shaped env refuses."""
+    from lerobot_korr.scripts.collect_demos import COLLECT_RECORD
+
+    record = dataset_root(name) / COLLECT_RECORD
+    recorded = float(json.loads(record.read_text())["reward_shaping"]) if record.exists() else None
+    if (recorded if recorded is not None else 0.0) == reward_shaping:
+        return
+    what = (
+        f"was collected with reward_shaping={recorded}"
+        if recorded is not None
+        else (f"has no {COLLECT_RECORD} (its rewards are taken as the sparse success reward)")
+    )
+    raise ValueError(
+        f"demo dataset {name} {what}, but the env's reward_shaping is {reward_shaping}: the replay would mix "
+        "two rewards. Collect the demos with lerobot-korr-collect --reward_shaping="
+        f"{reward_shaping} (the same seeds give the same frames, so the relabel cache still applies)"
+    )
+
+
 def executed_normalized_action(policy: Any, raw: Tensor) -> Tensor:
     """Raw env actions (N, A) -> the normalized actions the base's post-processor maps to them.
 
@@ -295,12 +327,16 @@ def load_demo_replay(
     seed: int,
     generator: torch.Generator | None = None,
     cache_dir: str | Path | None = None,
+    reward_shaping: float = 0.0,
 ) -> TransitionReplay | None:
     """A replay of every listed dataset's demo transitions (one column; episodes one after another, each
     ended at its last transition), or None when `datasets` is empty. `cache_dir`: where relabelled base
-    actions are kept across runs (`relabel_base_actions`)."""
+    actions are kept across runs (`relabel_base_actions`); `reward_shaping`: the env's, which each
+    dataset's rewards must have been recorded with (`check_demo_reward_shaping`)."""
     if not datasets:
         return None
+    for name in datasets:
+        check_demo_reward_shaping(name, reward_shaping)
     base = policy.frozen_base
     not_state = [k for k in base.input_keys if k not in base.state_keys]
     if not_state:

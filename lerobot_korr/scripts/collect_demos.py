@@ -9,6 +9,7 @@ episodes are kept unless `--keep_failed=true`. Read it back offline with
 `LeRobotDataset(repo_id, root=root)` or `lerobot-train --dataset.repo_id=... --dataset.root=...`.
 """
 
+import json
 import logging
 import multiprocessing as mp
 import os
@@ -29,6 +30,8 @@ AGENT_POS_NAMES = [
     "gripper_width",
 ]
 ACTION_NAMES = [*("x", "y", "z"), *(f"rot6d_{i}" for i in range(6)), "gripper"]
+# Under the dataset root: the collection's settings that LeRobot's metadata has no field for.
+COLLECT_RECORD = "meta/korr_collect.json"
 
 
 @dataclass
@@ -57,6 +60,10 @@ class CollectConfig:
     # "fast" (no shadows or anti-aliasing) or "pretty" (12x the cost a frame when OpenGL runs on the CPU,
     # results/bench_render_2core.txt). A policy should see images of the quality it is evaluated with.
     render_quality: str = "fast"
+    # The env's progress shaping (docs/world.md#reward-shaping) in the recorded `next.reward`; 0 records the
+    # sparse success reward. A learner that puts the demos in its replay needs the weight its own env uses
+    # (written to meta/korr_collect.json, checked by --td3.demo_datasets).
+    reward_shaping: float = 0.0
     # Parallel worker processes; default: all cores.
     num_workers: int | None = None
     # DART-style noise (Laskey et al., 2017): now and then the env executes the expert's gripper position
@@ -95,6 +102,12 @@ def _features(cfg: CollectConfig, n_env_state: int, state_names: list[str]) -> d
     return features
 
 
+def write_collect_record(root: Path, record: dict) -> None:
+    """What the dataset's rewards were recorded under, beside LeRobot's own metadata."""
+    path = root / COLLECT_RECORD
+    path.write_text(json.dumps(record, indent=2) + "\n")
+
+
 def _env_kwargs(cfg: CollectConfig) -> dict:
     return {
         "task": cfg.task,
@@ -105,6 +118,7 @@ def _env_kwargs(cfg: CollectConfig) -> dict:
         "observation_width": cfg.image_width,
         "observation_height": cfg.image_height,
         "render_quality": cfg.render_quality,
+        "reward_shaping": cfg.reward_shaping,
     }
 
 
@@ -250,6 +264,9 @@ def collect(cfg: CollectConfig) -> dict:
                 kept += 1
             bar.set_postfix(success=f"{successes / (bar.n + 1):.0%}", kept=kept)
     dataset.finalize()
+    write_collect_record(
+        root, {k: getattr(cfg, k) for k in ("task", "randomness", "disturbance", "reward_shaping", "seed")}
+    )
     return {
         "success_rate": successes / cfg.num_episodes,
         "episodes": cfg.num_episodes,

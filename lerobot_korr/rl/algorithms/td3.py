@@ -259,6 +259,7 @@ class TD3Algorithm(Algorithm):
                 seed=cfg.seed,
                 generator=trainer.generator,
                 cache_dir=td3.demo_relabel_cache,
+                reward_shaping=getattr(cfg.env, "reward_shaping", 0.0),
             )
         self.mixer = OnlineOfflineMixer(
             self.replay,  # type: ignore[arg-type]  (duck-typed: `sample(batch_size) -> BatchTransition`)
