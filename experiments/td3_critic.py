@@ -12,8 +12,8 @@ exploration noise as training; the policy and critics unchanged between them), t
     online   Q(x_t, a_base_t, a_exe_t) (the ensemble's mean) against each episode's eventual success at
              t = 100, 200, 300 (ROC AUC over each rollout's first episodes still running then: an iteration
              of 16 envs x 700 steps holds 16, ~2 of them winners at this base's rate), and the explained
-             variance of Q against the Monte-Carlo return of the rollouts' rewards, as ppo_signal.py does
-             for V.
+             variance of Q against the Monte-Carlo return of the success reward, as ppo_signal.py does
+             for V (a run with `env.reward_shaping` also earns the shaping: its EV is not comparable).
     demos    on every demo frame, Q of the expert's action, of the refined policy's deterministic action and
              of the base's own action: how often the critic ranks the expert's above the policy's and the
              policy's above the base's, and the mean gaps. The actor climbs Q: where Q prefers the policy's
