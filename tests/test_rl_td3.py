@@ -227,15 +227,15 @@ def test_demo_rewards_must_carry_the_envs_shaping(tmp_path):
     root = tmp_path / "demos"
     (root / "meta").mkdir(parents=True)
     # No record (an older collection, another tool's): the sparse reward, which a shaped env refuses.
-    check_demo_reward_shaping(str(root), 0.0)
+    check_demo_reward_shaping(root, str(root), 0.0)
     with pytest.raises(ValueError, match=r"has no meta/korr_collect.json .* reward_shaping is 1.0"):
-        check_demo_reward_shaping(str(root), 1.0)
+        check_demo_reward_shaping(root, str(root), 1.0)
     (root / COLLECT_RECORD).write_text(json.dumps({"reward_shaping": 1.0}))
-    check_demo_reward_shaping(str(root), 1.0)
+    check_demo_reward_shaping(root, str(root), 1.0)
     with pytest.raises(
         ValueError, match=r"collected with reward_shaping=1.0, but the env's reward_shaping is 0.0"
     ):
-        check_demo_reward_shaping(str(root), 0.0)
+        check_demo_reward_shaping(root, str(root), 0.0)
 
 
 def test_demo_relabelling_uses_the_base_action_on_each_demo_observation(tmp_path):
@@ -312,6 +312,11 @@ def test_demo_relabelling_uses_the_base_action_on_each_demo_observation(tmp_path
     # (Close, not equal: another batch of frames goes through the base's convolutions.)
     assert again.rows == first
     assert torch.allclose(again.newest(again.rows)["a_base"], rows["a_base"][:first], atol=1e-5)
+    # A shaped env refuses these (sparse, unrecorded) rewards before any relabelling.
+    with pytest.raises(ValueError, match="has no meta/korr_collect.json"):
+        load_demo_replay(
+            policy, [str(root)], 1, 3, 0.99, truncation_as_done=False, seed=0, reward_shaping=1.0
+        )
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -63,23 +63,14 @@ def open_dataset(name: str) -> Any:
     return LeRobotDataset(name)
 
 
-def dataset_root(name: str) -> Path:
-    """Where `open_dataset(name)` reads: the folder itself, or the repo id's folder in LeRobot's cache."""
-    path = Path(name).expanduser()
-    if path.is_dir():
-        return path
-    from lerobot.utils.constants import HF_LEROBOT_HOME
-
-    return Path(HF_LEROBOT_HOME) / name
-
-
-def check_demo_reward_shaping(name: str, reward_shaping: float) -> None:
-    """The demo dataset's rewards must be the env's: its `next.reward` is replayed beside the online ones.
-    lerobot-korr-collect records the shaping weight it collected with; a dataset without that record (an
-    older collection or another tool's) is taken as the sparse reward, which only a shaped env refuses."""
+def check_demo_reward_shaping(root: Path, name: str, reward_shaping: float) -> None:
+    """Demo dataset `name` (opened, at `root`) must hold the env's rewards: its `next.reward` is replayed
+    beside the online ones. lerobot-korr-collect records the shaping weight it collected with; a dataset
+    without that record (an older collection or another tool's) is taken as the sparse reward, which only a
+    shaped env refuses."""
     from lerobot_korr.scripts.collect_demos import COLLECT_RECORD
 
-    record = dataset_root(name) / COLLECT_RECORD
+    record = Path(root) / COLLECT_RECORD
     recorded = float(json.loads(record.read_text())["reward_shaping"]) if record.exists() else None
     if (recorded if recorded is not None else 0.0) == reward_shaping:
         return
@@ -250,11 +241,16 @@ def relabel_base_actions(
     return actions
 
 
-def demo_columns(policy: Any, name: str, max_episodes: int | None = None) -> dict[str, Tensor]:
+def demo_columns(
+    policy: Any, name: str, max_episodes: int | None = None, reward_shaping: float | None = None
+) -> dict[str, Tensor]:
     """The columns of demo dataset `name` a policy's replay reads (its base's inputs and the action, see
-    `read_columns`), the dataset checked against the policy's features first."""
+    `read_columns`), the dataset checked against the policy's features first, and, given the env's
+    `reward_shaping`, its rewards against the env's (`check_demo_reward_shaping`)."""
     dataset = open_dataset(name)
     check_dataset_features(policy, dataset, name)
+    if reward_shaping is not None:
+        check_demo_reward_shaping(dataset.root, name, reward_shaping)
     return read_columns(dataset, [*policy.frozen_base.input_keys, "action"], max_episodes)
 
 
@@ -335,8 +331,6 @@ def load_demo_replay(
     dataset's rewards must have been recorded with (`check_demo_reward_shaping`)."""
     if not datasets:
         return None
-    for name in datasets:
-        check_demo_reward_shaping(name, reward_shaping)
     base = policy.frozen_base
     not_state = [k for k in base.input_keys if k not in base.state_keys]
     if not_state:
@@ -344,9 +338,10 @@ def load_demo_replay(
             f"demo relabelling reads state-only bases; this base also needs {not_state} (images are not "
             "read from the demo datasets)"
         )
+    # Every dataset is opened and checked before the first is relabelled (minutes a dataset).
+    all_columns = [demo_columns(policy, name, max_episodes, reward_shaping) for name in datasets]
     parts = []
-    for i, name in enumerate(datasets):
-        columns = demo_columns(policy, name, max_episodes)
+    for i, (name, columns) in enumerate(zip(datasets, all_columns, strict=True)):
         if columns["episode_index"].numel() == 0:
             raise ValueError(f"demo dataset {name} has no frames")
         part = demo_transitions(policy, columns, truncation_as_done, seed + i, cache_dir)
