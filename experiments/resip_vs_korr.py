@@ -178,6 +178,12 @@ VARIANTS["resip_td3_from_bc_w5_shaped"] = [
     "--env.reward_shaping=1.0",
     f"--td3.demo_datasets=[{DEMOS_SHAPED}]",
 ]
+# resip_td3_from_bc with a critic of a longer horizon: its critic at 246k env steps ranked the episodes that
+# went on to win at chance or below early on (AUC 0.29 at t = 100, 0.94 at t = 300:
+# results/td3_critic/resip_td3_from_bc_000022.json), where with gamma 0.99 a win 300 steps ahead is worth
+# 0.05 and a 3-step target carries it back 3 steps an update. At gamma 0.998 it is worth 0.55, and 10-step
+# targets carry it back 10. BC weight 50 keeps the actor on the fit, so the rollouts stay comparable.
+VARIANTS["resip_td3_from_bc_long"] = [*VARIANTS["resip_td3_from_bc"], "--td3.gamma=0.998", "--td3.n_step=10"]
 # resip_det with the env's progress shaping (docs/world.md#reward-shaping): every step also rewards the
 # increase of the threaded assembly's progress, a potential a critic can predict, where resip_det's
 # critic did not predict success (results/ppo_signal/). Weight 1: all the progress is worth one success.
@@ -202,6 +208,7 @@ ON_BASE_DET = (
     "resip_td3_from_bc",
     "resip_td3_from_bc_w5",
     "resip_td3_from_bc_w5_shaped",
+    "resip_td3_from_bc_long",
     "resip_det_shaped",
     "resip_det_std2",
     "korr_stable_det_std2",
@@ -229,6 +236,8 @@ LABELS = {
     "resip_td3_from_bc_w5": "ResiP-style residual fitted to the demos, then TD3+BC, BC weight 5",
     "resip_td3_from_bc_w5_shaped": "ResiP-style residual fitted to the demos, then TD3+BC, BC weight 5, "
     "progress-shaped reward",
+    "resip_td3_from_bc_long": "ResiP-style residual fitted to the demos, then TD3+BC, gamma 0.998, 10-step "
+    "targets",
     "resip_det_shaped": "ResiP, issue 29 settings, progress-shaped reward",
     "resip_det_std2": "ResiP, issue 29 settings, exploration log std -2",
     "korr_stable_det_std2": "KORR (stable A), issue 29 settings, exploration log std -2",
