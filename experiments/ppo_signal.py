@@ -64,6 +64,18 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
     return float(greater / (positives.size * negatives.size))
 
 
+def auc_interval(scores: np.ndarray, labels: np.ndarray, resamples: int = 2000, seed: int = 0) -> list[float]:
+    """A 95 % percentile-bootstrap interval of `roc_auc` over the episodes (resampled with replacement;
+    draws without both outcomes left out): with a handful of winners an AUC is rough, and this says how."""
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, scores.size, size=(resamples, scores.size))
+    aucs = np.array([roc_auc(scores[d], labels[d]) for d in draws])
+    aucs = aucs[~np.isnan(aucs)]
+    if not aucs.size:
+        return [float("nan"), float("nan")]
+    return [float(np.percentile(aucs, 2.5)), float(np.percentile(aucs, 97.5))]
+
+
 def episode_outcomes(done: np.ndarray, success: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per (t, env): the index of the step at which the episode running at t ends (or T for one still
     running), and whether it ends in success. `done`, `success`: (T, N) booleans."""
@@ -103,6 +115,7 @@ def critic_diagnostics(
         alive = first_episode_running[t - 1] if t > 0 else np.ones(values.shape[1], dtype=bool)
         auc[str(t)] = {
             "auc": roc_auc(values[t, alive], won[t, alive]),
+            "interval_95": auc_interval(values[t, alive], won[t, alive]),
             "episodes": int(alive.sum()),
             "winners": int(won[t, alive].sum()),
         }

@@ -19,6 +19,17 @@ def test_roc_auc_counts_ordered_pairs_and_half_ties():
     assert np.isnan(signal.roc_auc(scores, np.ones(4, dtype=bool)))
 
 
+def test_auc_interval_is_narrow_with_many_episodes_and_wide_with_few():
+    rng = np.random.default_rng(3)
+    labels = rng.random(400) < 0.3
+    scores = labels + rng.normal(0.0, 1.0, 400)  # an informative but noisy score, AUC ~0.76
+    low, high = signal.auc_interval(scores, labels)
+    assert low < signal.roc_auc(scores, labels) < high and high - low < 0.15
+    few_low, few_high = signal.auc_interval(scores[:24], labels[:24])
+    assert few_high - few_low > 2 * (high - low)
+    assert np.isnan(signal.auc_interval(scores, np.zeros(400, dtype=bool))).all()
+
+
 def test_episode_outcomes_follow_each_column():
     done = np.array([[0, 0], [1, 0], [0, 0], [0, 1]], dtype=bool)
     success = np.array([[0, 0], [1, 0], [0, 0], [0, 0]], dtype=bool)
@@ -39,7 +50,9 @@ def test_critic_diagnostics_on_a_critic_that_knows_the_returns():
     out = signal.critic_diagnostics(values, done, success, reward, gamma)
     assert out["explained_variance_mc"] == pytest.approx(1.0)
     assert out["success_reward_scale"] == 2.0
-    assert out["auc_of_value_for_success"]["100"] == {"auc": 1.0, "episodes": 2, "winners": 1}
+    auc_100 = out["auc_of_value_for_success"]["100"]
+    assert (auc_100["auc"], auc_100["episodes"], auc_100["winners"]) == (1.0, 2, 1)
+    assert auc_100["interval_95"] == [1.0, 1.0]  # every draw with both outcomes ranks them right
     flipped = signal.critic_diagnostics(values[:, ::-1].copy(), done, success, reward, gamma)
     assert flipped["auc_of_value_for_success"]["200"]["auc"] == 0.0
     assert flipped["explained_variance_mc"] < 0
