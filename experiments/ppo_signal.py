@@ -91,22 +91,33 @@ def episode_outcomes(done: np.ndarray, success: np.ndarray) -> tuple[np.ndarray,
     return end, won
 
 
+def explained_variance_of_returns(
+    values: np.ndarray, reward: np.ndarray, done: np.ndarray, gamma: float
+) -> tuple[float, int]:
+    """EV of `values` against the discounted return of `reward` over each episode's remaining steps (the
+    rewards the buffer holds, shaping and normalization included: the critic's own target), on the rows
+    whose episode ends inside the rollout (a still-running episode's return is unknown), and their count."""
+    g = returns_to_go(reward, done, gamma)
+    end, _ = episode_outcomes(done, np.zeros_like(done))
+    valid = end < values.shape[0]
+    target_var = float(np.var(g[valid])) if valid.any() else 0.0
+    if target_var <= 0:
+        return float("nan"), int(valid.sum())
+    return 1.0 - float(np.var((g - values)[valid])) / target_var, int(valid.sum())
+
+
 def critic_diagnostics(
     values: np.ndarray, done: np.ndarray, success: np.ndarray, reward: np.ndarray, gamma: float
 ) -> dict[str, Any]:
     """AUC of V(x_t) for eventual success at `AUC_STEPS` (episodes that started at t = 0 and still run at t)
-    and the explained variance of V against the Monte-Carlo return of the success reward."""
+    and the explained variance of V against the Monte-Carlo return of the rollout's rewards."""
     end, won = episode_outcomes(done, success)
     steps = values.shape[0]
-    # The success reward's scale in the buffer (1, or 1 / the running return std when normalized).
+    # The success reward's scale in the buffer (1, or 1 / the running return std when normalized): the
+    # level a winning state's value is read against.
     scale = float(np.median(reward[success & done])) if (success & done).any() else 1.0
+    explained_variance, rows = explained_variance_of_returns(values, reward, done, gamma)
     t_index = np.arange(steps)[:, None]
-    finished = end < steps
-    mc_return = np.where(finished & won, scale * gamma ** (end - t_index).clip(min=0), 0.0)
-    # Only rows whose episode ends inside the rollout have a known Monte-Carlo return.
-    valid = finished
-    residual_var = float(np.var((mc_return - values)[valid]))
-    target_var = float(np.var(mc_return[valid]))
     first_episode_running = ~np.cumsum(done, axis=0).astype(bool) | (t_index == 0)
     auc = {}
     for t in AUC_STEPS:
@@ -121,9 +132,9 @@ def critic_diagnostics(
         }
     return {
         "auc_of_value_for_success": auc,
-        "explained_variance_mc": 1.0 - residual_var / target_var if target_var > 0 else float("nan"),
+        "explained_variance_mc": explained_variance,
         "success_reward_scale": scale,
-        "rows_with_mc_return": int(valid.sum()),
+        "rows_with_mc_return": rows,
     }
 
 

@@ -14,7 +14,7 @@ exploration noise as training; the policy and critics unchanged between them), t
              of 16 envs x 700 steps holds 16, ~2 of them winners at this base's rate), and the explained
              variance of Q against the discounted Monte-Carlo return of the rewards the env paid (the
              shaping included where the run has `env.reward_shaping`: Q's own target), on the rows whose
-             episode ends inside the rollout.
+             episode ends inside the rollout, as ppo_signal.py does for V.
     demos    on every demo frame, Q of the expert's action, of the refined policy's deterministic action and
              of the base's own action: how often the critic ranks the expert's above the policy's and the
              policy's above the base's, and the mean gaps. The actor climbs Q: where Q prefers the policy's
@@ -36,7 +36,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from kl_sources import restored_trainer  # noqa: E402
-from ppo_signal import SuccessRecorder, critic_diagnostics, episode_outcomes, returns_to_go  # noqa: E402
+from ppo_signal import SuccessRecorder, critic_diagnostics  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -52,21 +52,6 @@ def q_values(algorithm: Any, x: Any, a_base: Any, action: Any, chunk: int = 8192
             q = algorithm.critic(algorithm._critic_input(x[rows], a_base[rows], action[rows]))
             out.append(q.mean(dim=0).cpu().numpy())
     return np.concatenate(out) if out else np.zeros(0)
-
-
-def explained_variance_of_returns(
-    q: np.ndarray, reward: np.ndarray, done: np.ndarray, gamma: float
-) -> tuple[float, int]:
-    """EV of Q against the discounted return of `reward` over each episode's remaining steps, on the rows
-    whose episode ends inside the rollout (a still-running episode's return is unknown), and their count.
-    ppo_signal's critic_diagnostics targets the success reward alone, which a shaped run's Q does not."""
-    g = returns_to_go(reward, done, gamma)
-    end, _ = episode_outcomes(done, np.zeros_like(done))
-    valid = end < q.shape[0]
-    target_var = float(np.var(g[valid])) if valid.any() else 0.0
-    if target_var <= 0:
-        return float("nan"), int(valid.sum())
-    return 1.0 - float(np.var((g - q)[valid])) / target_var, int(valid.sum())
 
 
 def demo_preferences(algorithm: Any) -> dict[str, Any]:
@@ -159,10 +144,6 @@ def td3_critic(source: Path, rollouts: int = 4, make_env: Any = None) -> dict[st
                 columns["success"].append(np.stack(recorder.success))
             q, done, reward, success = (np.concatenate(columns[k], axis=1) for k in columns)
             online = critic_diagnostics(q, done, success, reward, cfg.td3.gamma)
-            online.pop("success_reward_scale")
-            online["explained_variance_mc"], online["rows_with_mc_return"] = explained_variance_of_returns(
-                q, reward, done, cfg.td3.gamma
-            )
             online["rollouts"] = rollouts
             online["successes"] = int((success & done).sum())
             online["episodes_ended"] = int(done.sum())

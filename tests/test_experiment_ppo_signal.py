@@ -38,6 +38,24 @@ def test_episode_outcomes_follow_each_column():
     assert end[:, 1].tolist() == [3, 3, 3, 3] and not won[:, 1].any()
 
 
+def test_explained_variance_targets_the_rewards_paid_on_finished_episodes():
+    # One env: an episode of 3 steps with shaped rewards (0.5, 0, 1) ending at t = 2, then one still
+    # running at the rollout's end (its rows have no known return and are left out).
+    reward = np.array([[0.5], [0.0], [1.0], [0.3], [0.3]])
+    done = np.array([[False], [False], [True], [False], [False]])
+    gamma = 0.5
+    returns = np.array([0.5 + 0.5 * (0.0 + 0.5 * 1.0), 0.0 + 0.5 * 1.0, 1.0])  # 0.75, 0.5, 1
+    exact = np.concatenate([returns, [7.0, -7.0]])[:, None]
+    ev, rows = signal.explained_variance_of_returns(exact, reward, done, gamma)
+    assert rows == 3 and ev == pytest.approx(1.0)
+    # A constant Q at the returns' mean explains none of their variance.
+    ev, _ = signal.explained_variance_of_returns(np.full((5, 1), returns.mean()), reward, done, gamma)
+    assert ev == pytest.approx(0.0)
+    # No finished episode: no target.
+    ev, rows = signal.explained_variance_of_returns(exact, reward, np.zeros_like(done), gamma)
+    assert rows == 0 and np.isnan(ev)
+
+
 def test_critic_diagnostics_on_a_critic_that_knows_the_returns():
     gamma, steps = 0.9, 301
     done = np.zeros((steps, 2), dtype=bool)
