@@ -184,6 +184,13 @@ VARIANTS["resip_td3_from_bc_w5_shaped"] = [
 # 0.05 and a 3-step target carries it back 3 steps an update. At gamma 0.998 it is worth 0.55, and 10-step
 # targets carry it back 10. BC weight 50 keeps the actor on the fit, so the rollouts stay comparable.
 VARIANTS["resip_td3_from_bc_long"] = [*VARIANTS["resip_td3_from_bc"], "--td3.gamma=0.998", "--td3.n_step=10"]
+# resip_td3_from_bc_long with a faster actor. At ResFiT's 1e-6 its actor barely moved: by iteration 19
+# (10,176 actor updates) no weight of the residual had changed by more than 0.0098, about the 0.0102 that
+# Adam's steps of 1e-6 in one direction add up to, and its BC loss on the demo rows stayed where the fit
+# left it (0.027, as in resip_td3_from_bc). ResFiT's rate goes with a UTD of 4 on one env; at this UTD of
+# 0.25 the actor gets 16x fewer updates per env step, so 10x and 100x the rate.
+VARIANTS["resip_td3_from_bc_long_lr1e5"] = [*VARIANTS["resip_td3_from_bc_long"], "--td3.lr_actor=1e-5"]
+VARIANTS["resip_td3_from_bc_long_lr1e4"] = [*VARIANTS["resip_td3_from_bc_long"], "--td3.lr_actor=1e-4"]
 # resip_det with the env's progress shaping (docs/world.md#reward-shaping): every step also rewards the
 # increase of the threaded assembly's progress, a potential a critic can predict, where resip_det's
 # critic did not predict success (results/ppo_signal/). Weight 1: all the progress is worth one success.
@@ -209,6 +216,8 @@ ON_BASE_DET = (
     "resip_td3_from_bc_w5",
     "resip_td3_from_bc_w5_shaped",
     "resip_td3_from_bc_long",
+    "resip_td3_from_bc_long_lr1e5",
+    "resip_td3_from_bc_long_lr1e4",
     "resip_det_shaped",
     "resip_det_std2",
     "korr_stable_det_std2",
@@ -238,6 +247,10 @@ LABELS = {
     "progress-shaped reward",
     "resip_td3_from_bc_long": "ResiP-style residual fitted to the demos, then TD3+BC, gamma 0.998, 10-step "
     "targets",
+    "resip_td3_from_bc_long_lr1e5": "ResiP-style residual fitted to the demos, then TD3+BC, gamma 0.998, "
+    "10-step targets, actor rate 1e-5",
+    "resip_td3_from_bc_long_lr1e4": "ResiP-style residual fitted to the demos, then TD3+BC, gamma 0.998, "
+    "10-step targets, actor rate 1e-4",
     "resip_det_shaped": "ResiP, issue 29 settings, progress-shaped reward",
     "resip_det_std2": "ResiP, issue 29 settings, exploration log std -2",
     "korr_stable_det_std2": "KORR (stable A), issue 29 settings, exploration log std -2",
